@@ -1,0 +1,400 @@
+"""The racing environment: A cars (default 2) on a track, pure and jittable (gymnax/JaxMARL style).
+
+    env = RaceEnv(EnvConfig())                 # static: shapes, sub-steps, models
+    params = env.default_params(tracks)        # pytree: every number a sweep may vary
+    obs, state = env.reset(key, params)        # obs (A, 162)
+    obs, state, rew, done, info = env.step(key, state, actions, params)
+
+Actions are (A, 2) in [-1, 1]: steering (scaled to +- params.steer_max rad) and speed (mapped to
+[speed_min, speed_max] m/s); out-of-range values are clipped, NaN/inf replaced by [0, -1] (no
+steering, stop) and counted in info["bad_actions"].
+
+Episodes end when any car collides (wall or car) or at the time limit. Auto-reset is
+*next-step*, as Gymnasium 1.x vector envs define it: the step that ends an episode returns the
+final observation (also in info["final_obs"]) with done=True; the next call ignores its actions,
+resets that env and returns the first observation of the new episode with reward 0 and
+info["valid"] = False (trainers drop that transition). Each step therefore ray-casts once, not
+twice as same-step auto-reset would. Per-car flags: info["terminated"] (this car crashed: no
+bootstrap) and info["truncated"] (the episode ended otherwise: bootstrap from final_obs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxrace import dynamics, lidar, obs_layout as OL
+from jaxrace.collision import footprint_points, pairwise_collisions, wall_collision
+from jaxrace.dynamics import CarState
+from jaxrace.geometry import wrap_angle
+from jaxrace.observation import build_observation, line_heading_at, line_points_at, project
+from jaxrace.params import VehicleParams
+from jaxrace.track import TrackSet
+
+__all__ = ["EnvConfig", "EnvParams", "RewardWeights", "Randomization", "EnvState", "RaceEnv",
+           "REWARD_TERMS"]
+
+REWARD_TERMS = ("velocity", "progress", "overtake", "raceline", "collision", "heading", "smooth")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static settings (they fix shapes or the compiled program)."""
+
+    num_agents: int = 2
+    substeps: int = 5  # physics steps of dt per control step
+    integrator: str = "rk4"
+    model: str = "st"
+    scan_mode: str = "obs"  # "obs": only the 108 observed beams; "full": all 1080 (info["scan"])
+    lidar_iterations: int = 24  # ray-marching budget (see jaxrace.lidar; 48 for f1tenth parity)
+    projection_window: int = 24  # raceline points searched on each side of the last projection
+    collision_spacing: float = 0.05  # m between footprint test points
+
+    def __post_init__(self):
+        if self.num_agents < 1:
+            raise ValueError(f"num_agents must be >= 1, got {self.num_agents}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
+        if self.scan_mode not in ("obs", "full"):
+            raise ValueError(f"scan_mode must be 'obs' or 'full', got {self.scan_mode!r}")
+        if self.integrator not in ("rk4", "euler"):
+            raise ValueError(f"integrator must be 'rk4' or 'euler', got {self.integrator!r}")
+
+    @property
+    def lidar_spec(self) -> lidar.LidarSpec:
+        stride = OL.BEAM_STRIDE if self.scan_mode == "obs" else 1
+        return lidar.LidarSpec(num_beams=OL.NUM_BEAMS_FULL, fov=OL.FOV, max_range=OL.RANGE_CLIP,
+                               stride=stride, iterations=self.lidar_iterations)
+
+
+@struct.dataclass
+class RewardWeights:
+    """Weights of the seven reward terms (see RaceEnv._reward); reward = sum(w_i * term_i)."""
+
+    velocity: Any = 0.2  # forward speed / speed_max, in [0, 1]
+    progress: Any = 1.0  # arc length gained / (speed_max * control period), about [0, 1]
+    overtake: Any = 0.2  # +1 leading .. -1 trailing, linear within params.overtake_gap
+    raceline: Any = -0.2  # |lateral error| clipped to 2 m, / 2
+    collision: Any = -5.0  # 1 on the step this car crashes
+    heading: Any = -0.1  # |heading error| / pi
+    smooth: Any = -0.1  # |change of steering command| / (2 steer_max)
+
+
+@struct.dataclass
+class Randomization:
+    """Domain-randomisation ranges, drawn per env at reset; all off by default."""
+
+    mu_scale: Any = (1.0, 1.0)  # friction multiplier range
+    mass_scale: Any = (1.0, 1.0)  # mass (and inertia) multiplier range
+    extra_delay_max: Any = 0  # extra steering delay, 0..this many physics steps
+    lidar_noise_std: Any = (0.0, 0.0)  # m
+    lidar_dropout: Any = (0.0, 0.0)  # probability a beam returns nothing
+    odom_noise_std: Any = 0.0  # m/s and rad/s on the observed ego velocity
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything numeric about the env; a batch of envs may carry different values."""
+
+    tracks: TrackSet
+    vehicle: VehicleParams = VehicleParams()
+    dt: Any = 0.01  # physics step (s); control period = dt * substeps
+    max_time: Any = 30.0  # episode length (s)
+    steer_max: Any = 0.34  # rad, |steering command| limit
+    speed_min: Any = 0.0  # m/s
+    speed_max: Any = 3.0  # m/s
+    rewards: RewardWeights = RewardWeights()
+    overtake_gap: Any = 3.0  # m: the overtake term is linear within +- this gap
+    start_gap: Any = (1.0, 10.0)  # m, opponent's head start along the raceline
+    start_swap_prob: Any = 0.5
+    start_lateral: Any = 0.2  # m, uniform lateral jitter
+    start_heading: Any = 0.1  # rad, uniform heading jitter
+    start_speed: Any = 0.0  # m/s
+    lidar_noise_std: Any = 0.0  # m (f1tenth_gym adds 0.01)
+    lidar_offset: Any = 0.0  # m forward of the pose
+    randomization: Randomization = Randomization()
+
+
+@struct.dataclass
+class EnvState:
+    cars: CarState  # (A,) batched car states
+    vehicle: VehicleParams  # (A,) leaves: the randomised params of each car
+    track_id: jax.Array  # () int32
+    s: jax.Array  # (A,) arc length on the raceline (m)
+    idx: jax.Array  # (A,) int32 nearest raceline index
+    lat: jax.Array  # (A,) lateral error (m)
+    race_pos: jax.Array  # (A,) distance raced from a common reference (m), unwrapped
+    start_pos: jax.Array  # (A,) race_pos at the start
+    lap_start_t: jax.Array  # (A,) s
+    last_lap_time: jax.Array  # (A,) s (0 until a lap is done)
+    laps: jax.Array  # (A,) int32
+    lead: jax.Array  # (A,) bool: ahead of the nearest opponent (with hysteresis)
+    overtakes: jax.Array  # (A,) int32 this episode
+    prev_action: jax.Array  # (A, 2) last applied [steer (rad), speed (m/s)]
+    lidar_noise: jax.Array  # () m
+    lidar_dropout: jax.Array  # ()
+    odom_noise: jax.Array  # ()
+    time: jax.Array  # () s
+    steps: jax.Array  # () int32
+    done: jax.Array  # () bool: the last step ended the episode (reset on the next call)
+    ep_return: jax.Array  # (A,)
+    last_obs: jax.Array  # (A, 162)
+
+
+class RaceEnv:
+    """Functional racing env; the object itself only holds the static EnvConfig."""
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        self.config = config
+        self._points = jnp.asarray(footprint_points(0.58, 0.31, config.collision_spacing))
+
+    @property
+    def num_agents(self) -> int:
+        return self.config.num_agents
+
+    @property
+    def obs_size(self) -> int:
+        return OL.OBS_SIZE
+
+    def default_params(self, tracks: TrackSet, **overrides) -> EnvParams:
+        return EnvParams(tracks=tracks, **overrides)
+
+    # ------------------------------------------------------------------ reset
+
+    def reset(self, key: jax.Array, params: EnvParams):
+        """Start a new episode: (obs (A, 162), state)."""
+        state = self._reset_state(key, params)
+        obs, _ = self._observe(jax.random.fold_in(key, 7), state, params)
+        return obs, state.replace(last_obs=obs)
+
+    def _reset_state(self, key, params: EnvParams) -> EnvState:
+        a = self.num_agents
+        ts = params.tracks
+        k_tr, k_s, k_gap, k_swap, k_lat, k_head, k_dr = jax.random.split(key, 7)
+        track_id = jax.random.randint(k_tr, (), 0, ts.num_tracks)
+        length = ts.length[track_id]
+        s0 = jax.random.uniform(k_s, (), maxval=length)
+        g = params.start_gap
+        gaps = jax.random.uniform(k_gap, (a - 1,), minval=g[0], maxval=g[1])
+        offs = jnp.concatenate([jnp.zeros((1,)), jnp.cumsum(gaps)])
+        swap = jax.random.bernoulli(k_swap, params.start_swap_prob)
+        if a == 2:
+            offs = jnp.where(swap, offs[::-1], offs)
+        race0 = s0 + offs  # (A,) unwrapped start positions
+        s = race0 % length
+        line = ts.line_xy[track_id]
+        xy = line_points_at(jnp, line, length, s)
+        psi = line_heading_at(jnp, line, length, s)
+        # lateral jitter, kept clear of the wall (the raceline may run close to it)
+        room = jnp.maximum(ts.line_width[track_id][jnp.round(s / (length / ts.num_points))
+                                                  .astype(jnp.int32) % ts.num_points] - 0.4, 0.0)
+        lat = jax.random.uniform(k_lat, (a,), minval=-1.0, maxval=1.0) * params.start_lateral
+        lat = jnp.clip(lat, -room, room)
+        xy = xy + lat[:, None] * jnp.stack([-jnp.sin(psi), jnp.cos(psi)], -1)
+        yaw = psi + jax.random.uniform(k_head, (a,), minval=-1.0, maxval=1.0) * params.start_heading
+        pose = jnp.concatenate([xy, yaw[:, None]], -1)
+        vehicle, delay, noise, dropout, odom = self._randomize(k_dr, params)
+        cars = jax.vmap(lambda p, d: dynamics.reset_state(p, d))(pose, delay)
+        cars = cars.replace(x=cars.x.at[:, dynamics.IV].set(params.start_speed))
+        n = ts.num_points
+        idx = jnp.round(s / (length / n)).astype(jnp.int32) % n
+        s_p, lat_p, idx = project(jnp, line, length, xy, idx, 2)
+        f = jnp.float32
+        return EnvState(
+            cars=cars, vehicle=vehicle, track_id=track_id, s=s_p, idx=idx, lat=lat_p,
+            race_pos=race0, start_pos=race0, lap_start_t=jnp.zeros((a,), f),
+            last_lap_time=jnp.zeros((a,), f), laps=jnp.zeros((a,), jnp.int32),
+            lead=self._gaps(race0) > 0, overtakes=jnp.zeros((a,), jnp.int32),
+            prev_action=jnp.zeros((a, 2), f), lidar_noise=noise, lidar_dropout=dropout,
+            odom_noise=odom, time=jnp.zeros((), f), steps=jnp.zeros((), jnp.int32),
+            done=jnp.zeros((), bool), ep_return=jnp.zeros((a,), f),
+            last_obs=jnp.zeros((a, OL.OBS_SIZE), f),
+        )
+
+    def _randomize(self, key, params: EnvParams):
+        a = self.num_agents
+        r = params.randomization
+        k = jax.random.split(key, 6)
+        mu = jax.random.uniform(k[0], (a,), minval=r.mu_scale[0], maxval=r.mu_scale[1])
+        ms = jax.random.uniform(k[1], (a,), minval=r.mass_scale[0], maxval=r.mass_scale[1])
+        v = params.vehicle
+        vehicle = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (a,)), v)
+        vehicle = vehicle.replace(mu=vehicle.mu * mu, m=vehicle.m * ms, I=vehicle.I * ms)
+        extra = jax.random.randint(k[2], (a,), 0, jnp.asarray(r.extra_delay_max) + 1)
+        delay = jnp.clip(dynamics.DEFAULT_DELAY_STEPS + extra, 0, dynamics.DEFAULT_BUFFER_SIZE)
+        noise = params.lidar_noise_std + jax.random.uniform(
+            k[3], (), minval=r.lidar_noise_std[0], maxval=r.lidar_noise_std[1])
+        dropout = jax.random.uniform(k[4], (), minval=r.lidar_dropout[0], maxval=r.lidar_dropout[1])
+        odom = jnp.asarray(r.odom_noise_std, jnp.float32)
+        return vehicle, delay.astype(jnp.int32), noise, dropout, odom
+
+    # ------------------------------------------------------------------ helpers
+
+    def _gaps(self, race_pos):
+        """(A,) signed lead (m) of the nearest other car over each car (+: the other is ahead)."""
+        a = self.num_agents
+        if a < 2:
+            return jnp.zeros((a,), race_pos.dtype)
+        d = race_pos[None, :] - race_pos[:, None]  # d[i, j] = lead of j over i
+        d = jnp.where(jnp.eye(a, dtype=bool), jnp.inf, d)
+        j = jnp.argmin(jnp.abs(d), axis=1)
+        return jnp.take_along_axis(d, j[:, None], 1)[:, 0]
+
+    def _nearest_other(self, pose):
+        a = self.num_agents
+        d = ((pose[None, :, :2] - pose[:, None, :2]) ** 2).sum(-1)
+        d = jnp.where(jnp.eye(a, dtype=bool), jnp.inf, d)
+        return jnp.argmin(d, axis=1)
+
+    def map_action(self, actions, params: EnvParams):
+        """Policy outputs (A, 2) in [-1, 1] -> ([steer rad, speed m/s], bad-value count)."""
+        bad = ~jnp.isfinite(actions)
+        safe = jnp.where(bad, jnp.array([0.0, -1.0]), actions)
+        safe = jnp.clip(safe, -1.0, 1.0)
+        steer = safe[:, 0] * params.steer_max
+        speed = params.speed_min + 0.5 * (safe[:, 1] + 1.0) * (params.speed_max - params.speed_min)
+        return jnp.stack([steer, speed], -1), bad.any(-1).sum()
+
+    def _observe(self, key, state: EnvState, params: EnvParams):
+        """(obs (A, 162), scans (A, B)) of all cars, each seeing the others' boxes."""
+        cfg = self.config
+        a = self.num_agents
+        ts = params.tracks
+        pose = state.cars.pose
+        spec = cfg.lidar_spec
+        k_noise, k_drop, k_odom = jax.random.split(key, 3)
+        v = state.vehicle
+
+        def one_scan(i, kn):
+            others = pose
+            valid = jnp.arange(a) != i
+            return lidar.scan(ts, state.track_id, pose[i], spec, others, valid, v.length[i],
+                              v.width[i], offset=params.lidar_offset,
+                              noise_std=state.lidar_noise, key=kn)
+
+        scans = jax.vmap(one_scan)(jnp.arange(a), jax.random.split(k_noise, a))
+        drop = jax.random.uniform(k_drop, scans.shape) < state.lidar_dropout
+        scans = jnp.where(drop, jnp.inf, scans)
+        obs_scan = scans if cfg.scan_mode == "obs" else scans[:, :: OL.BEAM_STRIDE]
+        x = state.cars.x
+        beta, vel = x[:, dynamics.ISLIP], x[:, dynamics.IV]
+        body_vel = jnp.stack([vel * jnp.cos(beta), vel * jnp.sin(beta), x[:, dynamics.IYAW_RATE]], -1)
+        noisy_vel = body_vel + state.odom_noise * jax.random.normal(k_odom, body_vel.shape)
+        line = ts.line_xy[state.track_id]
+        length = ts.length[state.track_id]
+        opp = self._nearest_other(pose) if a > 1 else jnp.zeros((a,), jnp.int32)
+        present = jnp.float32(a > 1)
+        gaps = self._gaps(state.race_pos)
+
+        def one_obs(i):
+            j = opp[i]
+            return build_observation(
+                jnp, obs_scan[i], pose[i], noisy_vel[i], pose[j], body_vel[j], present, line,
+                length, state.s[i], state.lat[i], state.s[j], gaps[i], state.prev_action[i])
+
+        obs = jax.vmap(one_obs)(jnp.arange(a))
+        return obs, scans
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams):
+        """One control step of all cars: (obs, state, rewards (A,), done (), info)."""
+        k_reset, k_obs = jax.random.split(key)
+        fresh = self._reset_state(k_reset, params)
+        stepped, rewards, terms, info = self._physics(state, actions, params)
+        was_done = state.done
+        new = jax.tree.map(lambda r, s: jnp.where(was_done, r, s), fresh, stepped)
+        obs, scans = self._observe(k_obs, new, params)
+        rewards = jnp.where(was_done, 0.0, rewards)
+        ep_return = new.ep_return + rewards
+        done = jnp.where(was_done, False, stepped.done)
+        new = new.replace(ep_return=ep_return, done=done, last_obs=obs)
+        a = self.num_agents
+        z = jnp.zeros((a,), bool)
+        info = {k: jnp.where(was_done, jnp.zeros_like(v), v) for k, v in info.items()}
+        info.update(
+            valid=~was_done,
+            terminated=jnp.where(was_done, z, info["crashed"]),
+            truncated=jnp.where(was_done, z, done & ~info["crashed"]),
+            final_obs=obs,
+            reward_terms={k: jnp.where(was_done, 0.0, v) for k, v in terms.items()},
+            episode_return=jnp.where(done, ep_return, 0.0),
+            episode_length=jnp.where(done, new.steps, 0),
+            laps=new.laps,
+            lap_time=new.last_lap_time,
+            overtakes=new.overtakes,
+            time=new.time,
+            s=new.s,
+            lat=new.lat,
+            pose=new.cars.pose,
+        )
+        if self.config.scan_mode == "full":
+            info["scan"] = scans
+        return obs, new, rewards, done, info
+
+    def _physics(self, state: EnvState, actions, params: EnvParams):
+        cfg = self.config
+        a = self.num_agents
+        ts = params.tracks
+        cmd, n_bad = self.map_action(actions, params)
+        step_fn = lambda c, u, p: dynamics.multi_step(  # noqa: E731
+            c, u, p, params.dt, cfg.substeps, cfg.integrator, cfg.model)
+        cars = jax.vmap(step_fn)(state.cars, cmd, state.vehicle)
+        pose = cars.pose
+        line = ts.line_xy[state.track_id]
+        length = ts.length[state.track_id]
+        s, lat, idx = project(jnp, line, length, pose[:, :2], state.idx, cfg.projection_window)
+        ds = wrap_angle((s - state.s) / length * 2 * jnp.pi) / (2 * jnp.pi) * length
+        race_pos = state.race_pos + ds
+        control_dt = params.dt * cfg.substeps
+        time = state.time + control_dt
+        laps_now = jnp.floor((race_pos - state.start_pos) / length).astype(jnp.int32)
+        new_lap = laps_now > state.laps
+        last_lap = jnp.where(new_lap, time - state.lap_start_t, state.last_lap_time)
+        lap_start = jnp.where(new_lap, time, state.lap_start_t)
+        laps = jnp.maximum(laps_now, state.laps)
+        wall = jax.vmap(lambda p: wall_collision(ts, state.track_id, p, self._points))(pose)
+        car_hit = pairwise_collisions(pose, 0.58, 0.31)
+        crashed = wall | car_hit
+        gaps = self._gaps(race_pos)
+        h = 0.5 * 0.58
+        lead = jnp.where(-gaps > h, True, jnp.where(-gaps < -h, False, state.lead))
+        overtakes = state.overtakes + (lead & ~state.lead).astype(jnp.int32)
+        steps = state.steps + 1
+        timeout = time >= params.max_time - 1e-6
+        done = jnp.any(crashed) | timeout
+        terms = self._reward_terms(cars, cmd, state, ds, lat, gaps, crashed, s, params)
+        w = params.rewards
+        rewards = sum(getattr(w, k) * terms[k] for k in REWARD_TERMS)
+        new = state.replace(cars=cars, s=s, idx=idx, lat=lat, race_pos=race_pos, laps=laps,
+                            lap_start_t=lap_start, last_lap_time=last_lap, lead=lead,
+                            overtakes=overtakes, prev_action=cmd, time=time, steps=steps,
+                            done=done)
+        info = {"crashed": crashed, "wall_collision": wall, "car_collision": car_hit,
+                "bad_actions": jnp.broadcast_to(n_bad, (a,)), "timeout": jnp.broadcast_to(timeout, (a,)),
+                "new_lap": new_lap}
+        return new, rewards, terms, info
+
+    def _reward_terms(self, cars, cmd, state, ds, lat, gaps, crashed, s, params):
+        """The seven terms, each (A,) and unweighted."""
+        x = cars.x
+        v_fwd = x[:, dynamics.IV] * jnp.cos(x[:, dynamics.ISLIP])
+        control_dt = params.dt * self.config.substeps
+        ts = params.tracks
+        line = ts.line_xy[state.track_id]
+        length = ts.length[state.track_id]
+        head_err = wrap_angle(x[:, dynamics.IYAW] - line_heading_at(jnp, line, length, s))
+        return {
+            "velocity": v_fwd / params.speed_max,
+            "progress": ds / (params.speed_max * control_dt),
+            "overtake": jnp.clip(-gaps / params.overtake_gap, -1.0, 1.0)
+            if self.num_agents > 1 else jnp.zeros_like(ds),
+            "raceline": jnp.clip(jnp.abs(lat), 0.0, 2.0) / 2.0,
+            "collision": crashed.astype(jnp.float32),
+            "heading": jnp.abs(head_err) / jnp.pi,
+            "smooth": jnp.abs(cmd[:, 0] - state.prev_action[:, 0]) / (2.0 * params.steer_max),
+        }

@@ -1,0 +1,69 @@
+"""Planar geometry helpers shared by numpy (host, car) and JAX (sim) code.
+
+Convention (project-wide): angles in radians, wrapped to [-π, π); vehicle frame x forward,
+y left; yaw ψ measured counter-clockwise from the world +x axis; a pose is [x, y, ψ] (m, m, rad).
+
+This module does not import JAX unless it is handed JAX arrays, so numpy-only code can use it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+PI = math.pi
+TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(a):
+    """Wrap angle(s) ``a`` (rad) into [-π, π). Works on floats, numpy and JAX arrays (jit-safe)."""
+    # the second % folds r == 2π (float rounding for tiny negative inputs) to 0; keeps the dtype
+    return (a + PI) % TWO_PI % TWO_PI - PI
+
+
+def wrap_angle_2pi(a):
+    """Wrap angle(s) ``a`` (rad) into [0, 2π) (f1tenth_gym's yaw convention)."""
+    return a % TWO_PI % TWO_PI
+
+
+def _xp(xp, *arrays):
+    """numpy unless ``xp`` is given or any input is a JAX array/tracer."""
+    if xp is not None:
+        return xp
+    for a in arrays:
+        if type(a).__module__.startswith(("jax", "jaxlib")):
+            import jax.numpy as jnp
+
+            return jnp
+    return np
+
+
+def rotation(yaw, xp=None):
+    """2-D rotation matrices R(ψ) = [[cos ψ, -sin ψ], [sin ψ, cos ψ]], shape (..., 2, 2)."""
+    xp = _xp(xp, yaw)
+    c, s = xp.cos(yaw), xp.sin(yaw)
+    return xp.stack([xp.stack([c, -s], axis=-1), xp.stack([s, c], axis=-1)], axis=-2)
+
+
+def to_local(xy, pose, xp=None):
+    """World points ``xy`` (..., 2) -> frame of ``pose`` (..., 3) [x, y, ψ]: R(-ψ)(xy - p).
+
+    Leading axes broadcast elementwise: N points against one pose is (N, 2) with (3,);
+    a batch of B poses with N points each needs pose[:, None, :].
+    """
+    xp = _xp(xp, xy, pose)
+    c, s = xp.cos(pose[..., 2]), xp.sin(pose[..., 2])
+    dx = xy[..., 0] - pose[..., 0]
+    dy = xy[..., 1] - pose[..., 1]
+    return xp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def to_world(xy_local, pose, xp=None):
+    """Points in the frame of ``pose`` (..., 3) -> world: R(ψ) xy_local + p.
+
+    Broadcasts as ``to_local``."""
+    xp = _xp(xp, xy_local, pose)
+    c, s = xp.cos(pose[..., 2]), xp.sin(pose[..., 2])
+    lx, ly = xy_local[..., 0], xy_local[..., 1]
+    return xp.stack([pose[..., 0] + c * lx - s * ly, pose[..., 1] + s * lx + c * ly], axis=-1)

@@ -1,0 +1,234 @@
+"""Batched 2-D LiDAR: sphere tracing over the map's distance field plus analytic car boxes.
+
+Ray marching runs a fixed number of iterations (no data-dependent loop, so lanes under vmap
+never wait for the slowest ray). Plain sphere tracing (step = distance field) converges slowly on
+rays that graze a wall; each iteration here therefore extrapolates the last two distance samples
+to the wall as if it were a plane (step = d * d_prev / (d_prev - d), capped at `max_relax` * d)
+and accepts that longer step only if the two free discs around consecutive samples overlap, i.e.
+no obstacle can hide in between; otherwise it falls back to the plain, always-safe step. Inside
+obstacles (and outside the map) the field is 0, so a ray that has hit stops by itself.
+
+Matches f1tenth_gym's scan: beams evenly over [-fov/2, +fov/2] (increment fov/(n-1)), nearest-cell
+lookups, ranges clipped to max_range, other cars as 0.58 m x 0.31 m boxes intersected exactly.
+`angle_table=2000` reproduces f1tenth_gym's quantised beam directions (parity mode only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrace.track import TrackSet, cell_index
+
+__all__ = ["LidarSpec", "beam_angles", "march", "box_ranges", "scan", "scan_poses"]
+
+
+@dataclasses.dataclass(frozen=True)
+class LidarSpec:
+    """Static LiDAR layout (hashable: it fixes array shapes and the compiled program).
+
+    num_beams: beams of the full scan over `fov` (rad); `stride` keeps every stride-th beam
+    (starting at beam 0), so `stride=10` computes only the 108 beams the observation uses.
+    iterations: fixed ray-marching budget; max_relax: cap on the planar over-relaxation factor.
+    angle_table: 0 for exact beam angles; 2000 reproduces f1tenth_gym's sin/cos table.
+    """
+
+    num_beams: int = 1080
+    fov: float = 4.7
+    max_range: float = 30.0
+    stride: int = 1
+    iterations: int = 48
+    max_relax: float = 1.0
+    angle_table: int = 0
+
+    def __post_init__(self):
+        if self.num_beams < 2 or self.stride < 1 or self.iterations < 1:
+            raise ValueError(f"bad LidarSpec: {self}")
+        if not (0 < self.fov <= 2 * np.pi) or self.max_range <= 0:
+            raise ValueError(f"bad LidarSpec fov/max_range: {self}")
+
+    @property
+    def beams(self) -> int:
+        """Number of beams actually computed."""
+        return len(range(0, self.num_beams, self.stride))
+
+
+def beam_angles(spec: LidarSpec) -> np.ndarray:
+    """Angles (rad, relative to the sensor heading) of the computed beams."""
+    full = -spec.fov / 2 + np.arange(spec.num_beams) * (spec.fov / (spec.num_beams - 1))
+    return full[:: spec.stride]
+
+
+def _directions(spec: LidarSpec, yaw: jax.Array) -> jax.Array:
+    """(B, 2) unit beam directions in the world frame for sensor heading yaw."""
+    ang = jnp.asarray(beam_angles(spec), jnp.float32)
+    theta = yaw + ang
+    if spec.angle_table:
+        n = spec.angle_table
+        theta = jnp.mod(theta, 2 * jnp.pi)
+        idx = jnp.floor(theta * (n / (2 * jnp.pi))).astype(jnp.int32)
+        theta = idx.astype(jnp.float32) * (2 * jnp.pi / (n - 1))
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+
+
+def march(
+    ts: TrackSet,
+    track_id: jax.Array,
+    origin: jax.Array,
+    dirs: jax.Array,
+    max_range: float | jax.Array,
+    iterations: int = 48,
+    max_relax: float = 1.0,
+) -> jax.Array:
+    """Range (m) along each unit direction dirs (B, 2) from origin (2,) to the map's obstacles.
+
+    Fixed budget of `iterations` distance-field lookups per ray. max_relax = 1 is plain sphere
+    tracing (f1tenth_gym's scheme); max_relax > 1 enables the checked over-relaxation described
+    in the module docstring.
+    """
+    sdf = ts.sdf.reshape(-1)
+    _, hp, wp = ts.sdf.shape
+    o = ts.origin[track_id]
+    inv_res = 1.0 / ts.resolution[track_id]
+    c, s = jnp.cos(o[2]), jnp.sin(o[2])
+    # ray origin and directions in cell units of the map frame (+1 for the zero border)
+    dx, dy = origin[0] - o[0], origin[1] - o[1]
+    pc = (dx * c + dy * s) * inv_res + 1.0
+    pr = (-dx * s + dy * c) * inv_res + 1.0
+    dc = (dirs[:, 0] * c + dirs[:, 1] * s) * inv_res
+    dr = (-dirs[:, 0] * s + dirs[:, 1] * c) * inv_res
+    base = track_id * (hp * wp)
+
+    def lookup(t):
+        col = jnp.clip(jnp.floor(pc + t * dc).astype(jnp.int32), 0, wp - 1)
+        row = jnp.clip(jnp.floor(pr + t * dr).astype(jnp.int32), 0, hp - 1)
+        return sdf.at[base + row * wp + col].get(mode="promise_in_bounds")
+
+    d0 = lookup(jnp.zeros_like(dc))
+    if max_relax <= 1.0:
+
+        def plain(_, t):
+            return t + lookup(t)
+
+        t = jax.lax.fori_loop(0, iterations, plain, d0)
+        return jnp.minimum(t, max_range)
+
+    near = 2.0 / inv_res  # plain steps within two cells of a wall, as f1tenth_gym ends its rays
+
+    def body(_, carry):
+        t_acc, d_acc, t, relax_ok = carry
+        d = lookup(t)
+        step = t - t_acc
+        ok = d_acc + d >= step  # free discs overlap: nothing can hide between the samples
+        shrink = d_acc - d
+        relax = jnp.where(shrink > 1e-6 * step, step / jnp.maximum(shrink, 1e-12), max_relax)
+        relax = jnp.clip(relax, 1.0, jnp.where(relax_ok & (d > near), max_relax, 1.0))
+        # rejected: retry from the accepted sample with the plain, always-safe step, and take
+        # the step after it plainly too (a planar guess from that pair would repeat itself)
+        t_new = jnp.where(ok, t + relax * d, t_acc + d_acc)
+        return (jnp.where(ok, t, t_acc), jnp.where(ok, d, d_acc),
+                jnp.minimum(t_new, max_range + 1.0), ok)
+
+    init = (jnp.zeros_like(dc), d0, d0, jnp.ones_like(dc, bool))
+    t_acc, d_acc, _, _ = jax.lax.fori_loop(0, iterations, body, init)
+    return jnp.minimum(t_acc + d_acc, max_range)
+
+
+def box_ranges(origin: jax.Array, dirs: jax.Array, box_pose: jax.Array, length: float | jax.Array,
+               width: float | jax.Array) -> jax.Array:
+    """Range (m) along dirs (B, 2) from origin (2,) to an oriented box (slab test); inf on a miss.
+
+    box_pose: [x, y, yaw] of the box centre; length along its heading, width across.
+    An origin inside the box gives 0.
+    """
+    c, s = jnp.cos(box_pose[2]), jnp.sin(box_pose[2])
+    px = origin[0] - box_pose[0]
+    py = origin[1] - box_pose[1]
+    lx = c * px + s * py
+    ly = -s * px + c * py
+    ux = c * dirs[:, 0] + s * dirs[:, 1]
+    uy = -s * dirs[:, 0] + c * dirs[:, 1]
+    hl, hw = 0.5 * length, 0.5 * width
+    tiny = 1e-9
+    inv_x = 1.0 / jnp.where(jnp.abs(ux) < tiny, jnp.where(ux < 0, -tiny, tiny), ux)
+    inv_y = 1.0 / jnp.where(jnp.abs(uy) < tiny, jnp.where(uy < 0, -tiny, tiny), uy)
+    tx1, tx2 = (-hl - lx) * inv_x, (hl - lx) * inv_x
+    ty1, ty2 = (-hw - ly) * inv_y, (hw - ly) * inv_y
+    t_near = jnp.maximum(jnp.minimum(tx1, tx2), jnp.minimum(ty1, ty2))
+    t_far = jnp.minimum(jnp.maximum(tx1, tx2), jnp.maximum(ty1, ty2))
+    hit = (t_near <= t_far) & (t_far >= 0.0)
+    return jnp.where(hit, jnp.maximum(t_near, 0.0), jnp.inf)
+
+
+def scan(
+    ts: TrackSet,
+    track_id: jax.Array,
+    pose: jax.Array,
+    spec: LidarSpec,
+    others: jax.Array | None = None,
+    others_valid: jax.Array | None = None,
+    car_length: float | jax.Array = 0.58,
+    car_width: float | jax.Array = 0.31,
+    max_range: float | jax.Array | None = None,
+    offset: float | jax.Array = 0.0,
+    noise_std: float | jax.Array = 0.0,
+    key: jax.Array | None = None,
+) -> jax.Array:
+    """One scan (B,) in metres from sensor pose [x, y, yaw] (m, m, rad) of track `track_id`.
+
+    others: (K, 3) poses of other cars, seen as boxes car_length x car_width (m), where
+    others_valid (K,) is True. offset: sensor mount forward of the pose (m). Gaussian range
+    noise (m) is added after clipping, as f1tenth_gym does, when `key` is given.
+    """
+    max_range = spec.max_range if max_range is None else max_range
+    origin = pose[:2] + offset * jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
+    dirs = _directions(spec, pose[2])
+    r = march(ts, track_id, origin, dirs, max_range, spec.iterations, spec.max_relax)
+    if others is not None:
+        valid = jnp.ones(others.shape[0], bool) if others_valid is None else others_valid
+        rb = jax.vmap(lambda b: box_ranges(origin, dirs, b, car_length, car_width))(others)
+        rb = jnp.where(valid[:, None], rb, jnp.inf)
+        r = jnp.minimum(r, rb.min(axis=0))
+    if key is not None:
+        r = r + noise_std * jax.random.normal(key, r.shape, r.dtype)
+    return r
+
+
+def scan_poses(
+    map_yaml: str | Path,
+    poses: np.ndarray,
+    opp_poses: np.ndarray | None,
+    num_beams: int = 1080,
+    fov: float = 4.7,
+    max_range: float = 30.0,
+    iterations: int = 48,
+    angle_table: int = 2000,
+    binarize: str = "gym",
+) -> np.ndarray:
+    """Host helper: scans (K, num_beams) for poses (K, 3) on a map yaml; opp_poses (K, 3) with
+    NaN rows for "no second car". Uses f1tenth_gym's binarisation by default (for parity)."""
+    from jaxrace.maps import distance_field, load_map
+    from jaxrace.track import TrackData, stack_tracks
+
+    m = load_map(map_yaml, binarize=binarize)
+    sdf = distance_field(m)
+    dummy = np.zeros((4, 7))
+    dummy[:, 1:3] = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    td = TrackData("scan", m, sdf, dummy, 4.0, np.zeros((4, 4)), dummy)
+    ts = stack_tracks([td])
+    spec = LidarSpec(num_beams=int(num_beams), fov=float(fov), max_range=float(max_range),
+                     iterations=iterations, angle_table=angle_table)
+    poses = jnp.asarray(poses, jnp.float32)
+    if opp_poses is None:
+        opp = np.zeros_like(np.asarray(poses))
+        valid = np.zeros(len(opp), bool)
+    else:
+        opp = np.asarray(opp_poses, np.float64)
+        valid = ~np.isnan(opp).any(axis=1)
+        opp = np.nan_to_num(opp)
+    fn = jax.jit(jax.vmap(lambda p, o, v: scan(ts, jnp.int32(0), p, spec, o[None], v[None])))
+    return np.asarray(fn(poses, jnp.asarray(opp, jnp.float32), jnp.asarray(valid)))

@@ -1,0 +1,521 @@
+"""Unscented Kalman filter for the opponent pose, written once over an array namespace ``xp``.
+
+Every function takes ``xp`` (``numpy`` or ``jax.numpy``) and is pure: the same code runs on the
+car (numpy only; this module imports no JAX at top level) and in the vmapped simulation study
+(``jax.jit`` / ``jax.vmap`` over thousands of filters; use float64 via
+``jax.experimental.enable_x64()`` when comparing with filterpy). There is no Python control flow
+on array values: branches are ``xp.where`` selections.
+
+Conventions
+-----------
+* State ``x = [px, py, vx, vy]``: opponent position [m] and velocity [m/s] in the ego ``base_link``
+  frame (x forward, y left). Angles in radians, wrapped to [-pi, pi).
+* Sigma points: scaled unscented transform (Wan & van der Merwe 2000; alpha, beta, kappa), order
+  ``x, x + columns of chol((n+lambda) P), x - columns`` (identical to filterpy's
+  ``MerweScaledSigmaPoints``, whose upper-triangular rows are our lower-triangular columns).
+* Additive noise: ``P- = sum Wc (chi - x-)(chi - x-)^T + Q``; update draws its sigma points from the
+  predicted ``(x-, P-)``, which is what filterpy does when it redraws ``sigmas_f`` at the end of
+  ``predict``; both therefore give the same numbers.
+* Measurement vectors have a fixed length ``NZ = 3`` so every sensor goes through one jittable
+  step; unused components are masked out exactly (zero gain, not merely large variance):
+
+  ============  ===============================  =======================================
+  sensor id     z                                 model
+  ============  ===============================  =======================================
+  ``LIDAR=0``   ``(x_s, y_s, -)``                 centre in the LiDAR frame
+  ``CAMERA=1``  ``(r_yolo, bearing, r_depth)``    ranges and bearing from the camera mount
+  ============  ===============================  =======================================
+
+  A YOLO-only reading masks ``r_depth``; a depth-only reading masks ``r_yolo``.
+
+Ego motion
+----------
+The logs are in the moving ego frame and carry no ego odometry, so by default ego motion is
+absorbed by the process noise (white-noise acceleration ``q_acc`` plus a position random walk
+``q_pos``; the lab opponent is slow, < 0.3 m/s). When ego odometry is available, pass the ego
+displacement since the previous event ``ego = (dx, dy, dyaw)`` (old ego frame, m, m, rad) to
+:func:`tracker_step`; the state is then moved into the new ego frame exactly
+(:func:`ego_motion_compensate`) before the constant-velocity prediction. The velocity state is the
+opponent's velocity relative to the ego, expressed in the ego frame.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+
+LIDAR = 0
+CAMERA = 1
+NZ = 3  # fixed measurement length (see module docstring)
+NX = 4  # kinematic state length; +2 camera range-bias states if settings.bias_states
+
+__all__ = [
+    "LIDAR", "CAMERA", "NZ", "NX", "state_dim", "wrap_angle", "merwe_weights", "sigma_points",
+    "unscented_transform", "ukf_predict", "ukf_update", "UpdateInfo", "cv_transition",
+    "cv_process_noise", "ego_motion_compensate", "ego_transform", "to_sensor_frame", "from_sensor_frame",
+    "h_lidar", "h_yolo", "h_depth", "h_camera", "mahalanobis2", "gate_candidates",
+    "predict_measurement", "measurement_noise", "init_from_measurement", "TrackState",
+    "StepInfo", "init_state", "tracker_predict", "tracker_step", "jax_tracker_step",
+]
+
+
+# --------------------------------------------------------------------------- basic pieces
+def wrap_angle(a, xp=np):
+    """Wrap angles [rad] to [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def merwe_weights(n: int, alpha: float, beta: float, kappa: float, xp=np):
+    """Scaled-UT weights ``(Wm, Wc)`` (each shape (2n+1,)) for state dimension ``n``."""
+    if n < 1:
+        raise ValueError(f"state dimension must be >= 1, got {n}")
+    if not alpha > 0:
+        raise ValueError(f"alpha must be > 0, got {alpha}")
+    lam = alpha ** 2 * (n + kappa) - n
+    if not n + lam > 0:
+        raise ValueError(f"n + lambda must be > 0 (alpha={alpha}, kappa={kappa}, n={n})")
+    wi = 0.5 / (n + lam)
+    wm = np.full(2 * n + 1, wi)
+    wc = np.full(2 * n + 1, wi)
+    wm[0] = lam / (n + lam)
+    wc[0] = lam / (n + lam) + (1.0 - alpha ** 2 + beta)
+    return xp.asarray(wm), xp.asarray(wc)
+
+
+def sigma_points(x, P, alpha: float, beta: float, kappa: float, xp=np):
+    """Scaled sigma points, shape (2n+1, n): ``x``, ``x + L_i``, ``x - L_i`` with
+    ``L = chol((n + lambda) P)`` (lower; columns ``L_i``). ``beta`` is unused here (weights only)."""
+    n = x.shape[-1]
+    lam = alpha ** 2 * (n + kappa) - n
+    L = xp.linalg.cholesky((n + lam) * P)
+    offs = L.T  # row i = column i of L
+    return xp.concatenate([x[None, :], x[None, :] + offs, x[None, :] - offs], axis=0)
+
+
+def unscented_transform(sigmas, Wm, Wc, noise_cov=None, angle_mask=None, xp=np):
+    """Weighted mean and covariance of transformed sigma points (rows of ``sigmas``).
+
+    ``angle_mask`` (bool, per component) marks angular components: their mean is taken as the
+    centre point plus the weighted mean of wrapped differences, and residuals are wrapped.
+    Returns ``(mean, cov)``; ``noise_cov`` is added to ``cov``.
+    """
+    mean = Wm @ sigmas
+    if angle_mask is not None:
+        ref = sigmas[0]
+        d = wrap_angle(sigmas - ref[None, :], xp)
+        mean = xp.where(angle_mask, wrap_angle(ref + Wm @ d, xp), mean)
+    y = sigmas - mean[None, :]
+    if angle_mask is not None:
+        y = xp.where(angle_mask[None, :], wrap_angle(y, xp), y)
+    cov = (y * Wc[:, None]).T @ y
+    if noise_cov is not None:
+        cov = cov + noise_cov
+    return mean, cov
+
+
+def ukf_predict(x, P, fx: Callable, Q, alpha=1.0, beta=2.0, kappa=0.0, xp=np,
+                return_sigmas=False):
+    """UKF predict with additive process noise ``Q``; ``fx(sigmas) -> sigmas`` acts on the
+    (2n+1, n) array of sigma points. Returns the prior ``(x, P)``, plus the propagated sigma
+    points if ``return_sigmas`` (to update with them instead of redrawing, see ukf_update)."""
+    n = x.shape[-1]
+    Wm, Wc = merwe_weights(n, alpha, beta, kappa, xp)
+    chi = fx(sigma_points(x, P, alpha, beta, kappa, xp))
+    xm, Pm = unscented_transform(chi, Wm, Wc, Q, None, xp)
+    return (xm, Pm, chi) if return_sigmas else (xm, Pm)
+
+
+class UpdateInfo(NamedTuple):
+    """Diagnostics of one update: innovation ``y``, its covariance ``S`` (masked components are
+    identity rows/columns), gain ``K``, predicted measurement ``zp``, squared Mahalanobis
+    distance ``d2`` over the unmasked components and their count ``dof``."""
+
+    y: Any
+    S: Any
+    K: Any
+    zp: Any
+    d2: Any
+    dof: Any
+
+
+def _masked_S(S, mask, xp):
+    m2 = mask[:, None] & mask[None, :]
+    eye = xp.eye(S.shape[-1], dtype=S.dtype)
+    return xp.where(m2, S, eye)
+
+
+def predict_measurement(x, P, hx: Callable, R, alpha=1.0, beta=2.0, kappa=0.0,
+                        angle_mask=None, xp=np, sigmas=None):
+    """Sigma-point prediction of the measurement: ``(zp, S, Pxz)`` with ``S`` including ``R``.
+    Sigma points are drawn from ``(x, P)`` unless ``sigmas`` is given (see ukf_update)."""
+    n = x.shape[-1]
+    Wm, Wc = merwe_weights(n, alpha, beta, kappa, xp)
+    chi = sigma_points(x, P, alpha, beta, kappa, xp) if sigmas is None else sigmas
+    zs = hx(chi)
+    zp, S = unscented_transform(zs, Wm, Wc, R, angle_mask, xp)
+    dz = zs - zp[None, :]
+    if angle_mask is not None:
+        dz = xp.where(angle_mask[None, :], wrap_angle(dz, xp), dz)
+    Pxz = ((chi - x[None, :]) * Wc[:, None]).T @ dz
+    return zp, S, Pxz
+
+
+def _residual(z, zp, angle_mask, xp):
+    y = z - zp
+    if angle_mask is not None:
+        y = xp.where(angle_mask, wrap_angle(y, xp), y)
+    return y
+
+
+def ukf_update(x, P, z, hx: Callable, R, alpha=1.0, beta=2.0, kappa=0.0, angle_mask=None,
+               mask=None, xp=np, sigmas=None):
+    """UKF update with additive measurement noise ``R``; ``hx(sigmas) -> (2n+1, nz)``.
+
+    Sigma points are redrawn from ``(x, P)`` (the prior), as filterpy does; pass the
+    propagated ``sigmas`` from ``ukf_predict(..., return_sigmas=True)`` for the textbook variant
+    that reuses them (Wan & van der Merwe; it ignores Q in the spread). ``mask`` (bool, nz) drops components
+    exactly: their residual is zero and their rows/columns of ``S`` and columns of ``Pxz`` are
+    decoupled, so the result equals an update with the unmasked components only.
+    Returns ``(x, P, UpdateInfo)``.
+    """
+    zp, S, Pxz = predict_measurement(x, P, hx, R, alpha, beta, kappa, angle_mask, xp, sigmas)
+    y = _residual(z, zp, angle_mask, xp)
+    if mask is not None:
+        y = xp.where(mask, y, 0.0)
+        S = _masked_S(S, mask, xp)
+        Pxz = xp.where(mask[None, :], Pxz, 0.0)
+        dof = xp.sum(mask)
+    else:
+        dof = z.shape[-1]
+    K = xp.linalg.solve(S.T, Pxz.T).T  # Pxz S^-1
+    x_new = x + K @ y
+    P_new = P - K @ S @ K.T
+    d2 = y @ xp.linalg.solve(S, y)
+    return x_new, P_new, UpdateInfo(y, S, K, zp, d2, dof)
+
+
+def mahalanobis2(y, S, xp=np):
+    """Squared Mahalanobis distance ``y^T S^-1 y``; ``y`` (nz,) or (K, nz)."""
+    Y = xp.atleast_2d(y)
+    d2 = xp.sum(Y * xp.linalg.solve(S, Y.T).T, axis=-1)
+    return d2 if y.ndim > 1 else d2[0]
+
+
+# --------------------------------------------------------------------------- models
+def cv_transition(sig, dt, v_damping=0.0, xp=np):
+    """Constant-velocity motion of (..., 4) states over ``dt`` [s].
+
+    ``v_damping`` [1/s] >= 0 lets the velocity decay as ``exp(-v_damping dt)`` (integrated
+    exactly into the position; an Ornstein-Uhlenbeck velocity for stop-and-go opponents);
+    0 gives the paper's pure constant-velocity model.
+    """
+    u = v_damping * dt
+    small = u < 1e-9
+    us = xp.where(small, 1.0, u)
+    phi = xp.where(small, 1.0 - 0.5 * u, -xp.expm1(-us) / us)  # (1 - e^-u) / u
+    a = xp.exp(-u)
+    g = dt * phi
+    px = sig[..., 0] + g * sig[..., 2]
+    py = sig[..., 1] + g * sig[..., 3]
+    kin = xp.stack([px, py, a * sig[..., 2], a * sig[..., 3]], axis=-1)
+    return xp.concatenate([kin, sig[..., 4:]], axis=-1)  # bias states (if any) unchanged
+
+
+def cv_process_noise(dt, q_acc, q_pos=0.0, xp=np, q_bias=0.0, n_bias=0):
+    """Process noise (4 + n_bias, 4 + n_bias) over ``dt`` [s]: continuous white-noise
+    acceleration of spectral density ``q_acc`` [m^2/s^3] per axis plus a position random walk
+    ``q_pos`` [m^2/s] (which absorbs uncompensated ego motion); bias states random-walk with
+    ``q_bias`` [m^2/s]."""
+    dt = xp.asarray(dt, dtype=float)
+    q11 = q_acc * dt ** 3 / 3.0 + q_pos * dt
+    q12 = q_acc * dt ** 2 / 2.0
+    q22 = q_acc * dt
+    z = 0.0 * dt
+    Qk = xp.stack([
+        xp.stack([q11, z, q12, z]), xp.stack([z, q11, z, q12]),
+        xp.stack([q12, z, q22, z]), xp.stack([z, q12, z, q22]),
+    ])
+    if n_bias == 0:
+        return Qk
+    Qb = (q_bias * dt) * xp.eye(n_bias)
+    top = xp.concatenate([Qk, xp.zeros((4, n_bias))], axis=1)
+    bot = xp.concatenate([xp.zeros((n_bias, 4)), Qb], axis=1)
+    return xp.concatenate([top, bot], axis=0)
+
+
+def state_dim(s) -> int:
+    """State length for settings ``s``: 4, or 6 with camera range-bias states."""
+    return NX + (2 if s.bias_states else 0)
+
+
+def ego_motion_compensate(x, P, ego, xp=np):
+    """Move state ``(x, P)`` into the new ego frame after an ego displacement
+    ``ego = (dx, dy, dyaw)`` expressed in the old frame [m, m, rad]: ``p' = R(-dyaw)(p - d)``,
+    ``v' = R(-dyaw) v`` (bias states unchanged). Exact (linear); the velocity stays relative."""
+    T = ego_transform(ego, x.shape[-1], xp)
+    z = 0.0 * ego[0]
+    d = xp.concatenate([xp.stack([ego[0], ego[1]]), xp.zeros(x.shape[-1] - 2) + z])
+    return T @ (x - d), T @ P @ T.T
+
+
+def ego_transform(ego, n=NX, xp=np):
+    """Linear part (n, n) of :func:`ego_motion_compensate`: blockdiag(R, R, I)."""
+    c, s = xp.cos(ego[2]), xp.sin(ego[2])
+    Rm = xp.stack([xp.stack([c, s]), xp.stack([-s, c])])
+    Z = xp.zeros((2, 2)) + 0.0 * c
+    nb = n - NX
+    rows = [xp.concatenate([Rm, Z, xp.zeros((2, nb))], axis=1),
+            xp.concatenate([Z, Rm, xp.zeros((2, nb))], axis=1)]
+    if nb:
+        rows.append(xp.concatenate([xp.zeros((nb, NX)), xp.eye(nb)], axis=1))
+    return xp.concatenate(rows, axis=0)
+
+
+def to_sensor_frame(p, mount, xp=np):
+    """Points (..., 2) in base frame -> sensor frame for ``mount = (x, y, yaw)`` [m, m, rad]
+    (the sensor's pose in the base frame)."""
+    c, s = xp.cos(mount[2]), xp.sin(mount[2])
+    dx = p[..., 0] - mount[0]
+    dy = p[..., 1] - mount[1]
+    return xp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def from_sensor_frame(q, mount, xp=np):
+    """Inverse of :func:`to_sensor_frame`."""
+    c, s = xp.cos(mount[2]), xp.sin(mount[2])
+    return xp.stack([mount[0] + c * q[..., 0] - s * q[..., 1],
+                     mount[1] + s * q[..., 0] + c * q[..., 1]], axis=-1)
+
+
+def h_lidar(sig, mount=(0.0, 0.0, 0.0), xp=np):
+    """LiDAR model: opponent centre (x, y) [m] in the LiDAR frame; (..., 2)."""
+    return to_sensor_frame(sig[..., :2], mount, xp)
+
+
+def _range_bearing(sig, mount, xp):
+    q = to_sensor_frame(sig[..., :2], mount, xp)
+    return xp.sqrt(q[..., 0] ** 2 + q[..., 1] ** 2), xp.arctan2(q[..., 1], q[..., 0])
+
+
+def h_yolo(sig, mount=(0.0, 0.0, 0.0), range_bias=0.0, xp=np):
+    """YOLO model: (range + range_bias, bearing) [m, rad] from the camera mount; ``range_bias``
+    is the sensor's mean error (measured - true range)."""
+    r, b = _range_bearing(sig, mount, xp)
+    return xp.stack([r + range_bias, b], axis=-1)
+
+
+def h_depth(sig, mount=(0.0, 0.0, 0.0), range_offset=0.0, xp=np):
+    """Depth model: (range - range_offset, bearing): the depth image sees the opponent's near
+    face, ``range_offset`` [m] in front of its centre."""
+    r, b = _range_bearing(sig, mount, xp)
+    return xp.stack([r - range_offset, b], axis=-1)
+
+
+def h_camera(sig, mount=(0.0, 0.0, 0.0), yolo_bias=0.0, depth_offset=0.0, xp=np):
+    """Combined camera model ``(r_yolo, bearing, r_depth)`` (one frame shares one bearing).
+    With 6-element states, components 4 and 5 are online YOLO / depth range-bias states added
+    to the fixed calibration (``r_yolo = r + yolo_bias + b4``, ``r_depth = r - offset + b5``)."""
+    r, b = _range_bearing(sig, mount, xp)
+    by = sig[..., 4] if sig.shape[-1] > 4 else 0.0
+    bd = sig[..., 5] if sig.shape[-1] > 5 else 0.0
+    return xp.stack([r + yolo_bias + by, b, r - depth_offset + bd], axis=-1)
+
+
+def gate_candidates(zp, S, Z, valid, threshold, angle_mask=None, mask=None, xp=np):
+    """Pick the candidate measurement the prediction explains best.
+
+    ``Z`` (K, nz) candidates with ``valid`` (K,) flags, predicted ``zp`` and innovation
+    covariance ``S`` (same for every candidate). Returns ``(index, d2_best, accepted)`` where
+    ``accepted = valid[index] and d2_best <= threshold`` (chi-square gate on squared Mahalanobis
+    distance). ``mask`` drops measurement components as in :func:`ukf_update`.
+    """
+    Y = Z - zp[None, :]
+    if angle_mask is not None:
+        Y = xp.where(angle_mask[None, :], wrap_angle(Y, xp), Y)
+    if mask is not None:
+        Y = xp.where(mask[None, :], Y, 0.0)
+        S = _masked_S(S, mask, xp)
+    d2 = xp.sum(Y * xp.linalg.solve(S, Y.T).T, axis=-1)
+    d2 = xp.where(valid, d2, xp.inf)
+    k = xp.argmin(d2)
+    best = d2[k]
+    return k, best, valid[k] & (best <= threshold)
+
+
+# --------------------------------------------------------------------------- tracker
+class TrackState(NamedTuple):
+    """Tracker state (a pytree under JAX). ``t`` time of ``x`` [s]; ``t_accept`` time of the last
+    accepted update [s]; ``n_reject`` consecutive gated-out events; ``initialized`` flag."""
+
+    x: Any
+    P: Any
+    t: Any
+    t_accept: Any
+    n_reject: Any
+    initialized: Any
+
+
+class StepInfo(NamedTuple):
+    """What one :func:`tracker_step` did: ``accepted`` (measurement used), ``reinit`` (track
+    re-initialised from it), ``index`` (chosen candidate), ``d2`` (its squared Mahalanobis
+    distance), ``zp`` (predicted measurement), ``depth_used`` (camera depth component used)."""
+
+    accepted: Any
+    reinit: Any
+    index: Any
+    d2: Any
+    zp: Any
+    depth_used: Any
+
+
+def _p0(s, xp):
+    nb = state_dim(s) - NX
+    return xp.asarray(np.diag([s.p0_sigma ** 2] * 2 + [s.v0_sigma ** 2] * 2
+                              + [s.bias0_sigma ** 2] * nb))
+
+
+def init_state(s, xp=np) -> TrackState:
+    """An uninitialised track (the first measurement initialises it). ``s``: PoseSettings."""
+    return TrackState(x=xp.zeros(state_dim(s), dtype=float), P=_p0(s, xp) + 0.0,
+                      t=xp.zeros((), dtype=float), t_accept=xp.zeros((), dtype=float),
+                      n_reject=xp.zeros((), dtype=int), initialized=xp.zeros((), dtype=bool))
+
+
+def _prior(state: TrackState, t, s, ego, xp):
+    dt = xp.maximum(t - state.t, 0.0)
+    x, P = state.x, state.P
+    if ego is not None:
+        x, P = ego_motion_compensate(x, P, xp.asarray(ego, dtype=float), xp)
+    Q = cv_process_noise(dt, s.q_acc, s.q_pos, xp, s.q_bias, state_dim(s) - NX)
+    return ukf_predict(x, P, lambda c: cv_transition(c, dt, s.v_damping, xp), Q,
+                       s.alpha, s.beta, s.kappa, xp)
+
+
+def tracker_predict(state: TrackState, t, s, ego=None, xp=np):
+    """Prediction ``(x, P)`` of the track at output time ``t`` [s] (state unchanged); use it for
+    a fixed-rate output (e.g. 10 Hz) between sensor events."""
+    return _prior(state, xp.asarray(t, dtype=float), s, ego, xp)
+
+
+def _hx(sig, sensor, s, xp):
+    """Measurement model of ``sensor`` in the fixed NZ layout (selected, not branched)."""
+    zl = h_lidar(sig, s.lidar_mount, xp)
+    zl = xp.concatenate([zl, 0.0 * zl[..., :1]], axis=-1)
+    zc = h_camera(sig, s.camera_mount, s.yolo_bias, s.depth_offset, xp)
+    return xp.where(sensor == LIDAR, zl, zc)
+
+
+def measurement_noise(x, sensor, s, xp=np):
+    """Measurement covariance (NZ, NZ) of ``sensor`` at predicted state ``x``. Camera range
+    noise grows with the square of the predicted range ``r`` (pinhole: dr/dh ~ r^2):
+    ``sigma = sigma0 + sigma_r2 * r^2`` [m]."""
+    cm = s.camera_mount
+    r2 = (x[0] - cm[0]) ** 2 + (x[1] - cm[1]) ** 2
+    sy = s.yolo_sigma0 + s.yolo_sigma_r2 * r2
+    sd = s.depth_sigma0 + s.depth_sigma_r2 * r2
+    rl = xp.stack([s.lidar_sigma ** 2 + 0.0 * r2, s.lidar_sigma ** 2 + 0.0 * r2, 1.0 + 0.0 * r2])
+    rc = xp.stack([sy ** 2, s.bearing_sigma ** 2 + 0.0 * r2, sd ** 2])
+    return xp.diag(xp.where(sensor == LIDAR, rl, rc))
+
+
+def _angle_mask(sensor, xp):
+    return (sensor == CAMERA) & xp.asarray([False, True, False])
+
+
+def init_from_measurement(z, sensor, mask, s, xp=np):
+    """State (NX,) from one measurement: position from the LiDAR centre, or from the camera
+    bearing and range (depth + offset when measured, else YOLO - bias); velocity zero."""
+    pl = from_sensor_frame(z[:2], s.lidar_mount, xp)
+    r = xp.where(mask[2], z[2] + s.depth_offset, z[0] - s.yolo_bias)
+    pc = from_sensor_frame(xp.stack([r * xp.cos(z[1]), r * xp.sin(z[1])]), s.camera_mount, xp)
+    p = xp.where(sensor == LIDAR, pl, pc)
+    return xp.concatenate([p, 0.0 * p])  # kinematic part; see tracker_step for biases
+
+
+def _gate_threshold(dof, table, xp):
+    tab = xp.asarray((math.inf,) + tuple(table))
+    return tab[xp.clip(dof, 0, len(table))]
+
+
+def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=np):
+    """Process one sensor event: predict to ``t`` [s], gate, update or re-initialise.
+
+    ``sensor``: ``LIDAR`` or ``CAMERA``. ``Z`` (K, NZ) candidate measurements (LiDAR: K box
+    centres ``(x, y, 0)`` in the LiDAR frame; camera: K=1, ``(r_yolo, bearing, r_depth)``);
+    ``valid`` (K,) which candidates exist (none valid = a missed detection); ``mask`` (NZ,)
+    which components are measured (LiDAR ``(1, 1, 0)``; camera ``(1, 1, depth_ok)``).
+    ``s``: PoseSettings. ``ego``: optional ego displacement ``(dx, dy, dyaw)`` since the
+    previous event (see the module docstring); ``None`` = absorbed by process noise.
+
+    Gating: the candidate with the smallest squared Mahalanobis distance ``d2`` is chosen.
+    Camera components are first gated one by one (``d2_i <= s.component_gate``, 1 dof) and
+    inconsistent ones dropped (e.g. a YOLO range far off while depth agrees). The event is
+    accepted if the remaining ``d2`` is within the chi-square threshold for its degrees of
+    freedom (``s.lidar_gate`` for LiDAR, ``s.camera_gate[dof - 1]`` for the camera).
+
+    Recovery: the track is (re-)initialised from the chosen candidate when it is not yet
+    initialised, or when the event is rejected and the track is lost: ``s.max_rejections``
+    consecutive rejected detections, or no accepted update for ``s.lost_timeout`` s. LiDAR
+    may re-initialise only if ``s.lidar_can_init`` (the camera identifies the car; a LiDAR
+    cluster may be a wall or another object).
+
+    Returns ``(new_state, x, P, StepInfo)`` with ``(x, P)`` the estimate at ``t``.
+    """
+    Z = xp.asarray(Z, dtype=float)
+    valid = xp.asarray(valid, dtype=bool)
+    mask = xp.asarray(mask, dtype=bool)
+    sensor = xp.asarray(sensor)
+    t = xp.asarray(t, dtype=float)
+    is_lidar = sensor == LIDAR
+    am = _angle_mask(sensor, xp)
+    xpr, Ppr = _prior(state, t, s, ego, xp)
+    R = measurement_noise(xpr, sensor, s, xp)
+    hx = lambda sig: _hx(sig, sensor, s, xp)  # noqa: E731
+    zp, S, _ = predict_measurement(xpr, Ppr, hx, R, s.alpha, s.beta, s.kappa, am, xp)
+    k, _, _ = gate_candidates(zp, S, Z, valid, math.inf, am, mask, xp)
+    z = Z[k]
+    y = _residual(z, zp, am, xp)
+    comp_ok = (y ** 2) <= s.component_gate * xp.diagonal(S)
+    umask = mask & (is_lidar | comp_ok)
+    dof = xp.sum(umask)
+    _, d2, _ = gate_candidates(zp, S, z[None, :], valid[k][None], math.inf, am, umask, xp)
+    thr = xp.where(is_lidar, s.lidar_gate, _gate_threshold(dof, s.camera_gate, xp))
+    ok = valid[k] & (dof > 0) & (d2 <= thr)
+    xu, Pu, _ = ukf_update(xpr, Ppr, z, hx, R, s.alpha, s.beta, s.kappa, am, umask, xp)
+    lost = (state.n_reject >= s.max_rejections) | ((t - state.t_accept) > s.lost_timeout)
+    can_init = xp.where(is_lidar, s.lidar_can_init, True)
+    reinit = valid[k] & can_init & ((~state.initialized) | (lost & ~ok))
+    accept = ok & state.initialized & ~reinit
+    # re-initialisation resets the kinematic part; bias states (sensor properties) are kept
+    n = xpr.shape[-1]
+    x0 = xp.concatenate([init_from_measurement(z, sensor, mask, s, xp)[:NX], xpr[NX:]])
+    idx = xp.arange(n)
+    bias_block = (idx[:, None] >= NX) & (idx[None, :] >= NX)
+    P0 = xp.where(bias_block, Ppr, _p0(s, xp))
+    x_new = xp.where(reinit, x0, xp.where(accept, xu, xpr))
+    P_new = xp.where(reinit, P0, xp.where(accept, Pu, Ppr))
+    used = accept | reinit
+    rejected = state.initialized & valid[k] & ~used
+    new = TrackState(
+        x=x_new, P=P_new, t=xp.where(state.initialized | reinit, t, state.t),
+        t_accept=xp.where(used, t, state.t_accept),
+        n_reject=xp.where(used, 0, state.n_reject + xp.where(rejected, 1, 0)),
+        initialized=state.initialized | reinit)
+    info = StepInfo(accepted=accept, reinit=reinit, index=k, d2=d2, zp=zp,
+                    depth_used=(~is_lidar) & accept & umask[2])
+    return new, x_new, P_new, info
+
+
+def jax_tracker_step(s):
+    """``jax.jit``-compiled :func:`tracker_step` for settings ``s`` with ``xp=jax.numpy``:
+    ``step(state, t, sensor, Z, valid, mask, ego)`` (``ego`` a 3-vector, zeros if unknown);
+    vmap it over a batch of states and events. Imports JAX lazily."""
+    import jax
+    import jax.numpy as jnp
+
+    def step(state, t, sensor, Z, valid, mask, ego):
+        return tracker_step(state, t, sensor, Z, valid, mask, s, ego, jnp)
+
+    return jax.jit(step)

@@ -1,0 +1,326 @@
+"""Tracks as device pytrees: distance field + raceline, stacked so that one batch holds many tracks.
+
+A `TrackSet` always carries a leading track axis T (T = 1 for a single track). Jitted code never
+slices the big arrays per env (that would copy a whole map per env under vmap); it indexes them
+with a per-env `track_id` instead:
+
+- `sdf` (T, H+2, W+2) float32: the map's distance field (m) with a one-cell border of zeros, so a
+  point outside the map reads as an obstacle after a single index clamp. Maps smaller than the
+  batch's largest are padded with zeros (obstacle) at the top/right.
+- raceline arrays (T, N, ...): the reference line resampled to N points evenly spaced in arc
+  length (spacing `ds` = lap length / N differs per track), so tracks of any length stack.
+
+Host-side loading (`load_track`) resolves a name from the registry in the repository's `tracks/`
+folder, or any F1TENTH map yaml; a missing centerline or raceline is generated and cached.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxrace.maps import MapError, OccupancyMap, distance_field, load_map
+from jaxrace.trackio import read_centerline_csv, read_raceline_csv, write_centerline_csv, write_raceline_csv
+
+__all__ = [
+    "TrackData",
+    "TrackSet",
+    "TRACKS_DIR",
+    "DEFAULT_TRACK",
+    "available_tracks",
+    "resolve_track",
+    "load_track",
+    "stack_tracks",
+    "load_trackset",
+    "distance_at",
+    "resample_closed",
+]
+
+TRACKS_DIR = Path(__file__).resolve().parents[1] / "tracks"
+DEFAULT_TRACK = "default"
+DEFAULT_NUM_POINTS = 1024
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackData:
+    """One track on the host (numpy): its map, distance field and resampled raceline."""
+
+    name: str
+    map: OccupancyMap
+    sdf: np.ndarray  # (H, W) m
+    line: np.ndarray  # (N, 7) [s, x, y, psi, kappa, vx, width] resampled evenly in s
+    length: float  # lap length of the line (m)
+    centerline: np.ndarray  # (Nc, 4) [x, y, w_right, w_left]
+    raceline_raw: np.ndarray  # (M, 7) the raceline as read/made (open loop)
+
+    @property
+    def lap_time_estimate(self) -> float:
+        """Lap time (s) of the raceline's own speed profile."""
+        r = self.raceline_raw
+        s = np.append(r[:, 0], self.length)
+        v = np.append(r[:, 5], r[0, 5])
+        v_mid = 0.5 * (v[1:] + v[:-1])
+        return float(np.sum(np.diff(s) / np.maximum(v_mid, 1e-3)))
+
+    def lap_time_at_cap(self, v_cap: float) -> float:
+        """Lap time (s) of the raceline's profile with the speed capped at v_cap (m/s)."""
+        r = self.raceline_raw
+        s = np.append(r[:, 0], self.length)
+        v = np.minimum(np.append(r[:, 5], r[0, 5]), v_cap)
+        v_mid = 0.5 * (v[1:] + v[:-1])
+        return float(np.sum(np.diff(s) / np.maximum(v_mid, 1e-3)))
+
+
+@struct.dataclass
+class TrackSet:
+    """T tracks stacked for jitted code. All fields are device arrays with a leading T axis."""
+
+    sdf: jax.Array  # (T, H+2, W+2) float32 distance field with zero border (m)
+    resolution: jax.Array  # (T,) m per cell
+    origin: jax.Array  # (T, 3) map origin [x, y, yaw] (m, m, rad)
+    line_xy: jax.Array  # (T, N, 2) raceline points (m)
+    line_psi: jax.Array  # (T, N) heading (rad, [-pi, pi))
+    line_kappa: jax.Array  # (T, N) curvature (1/m, > 0 left)
+    line_v: jax.Array  # (T, N) raceline speed profile (m/s)
+    line_width: jax.Array  # (T, N) free distance to the nearest wall at the point (m)
+    length: jax.Array  # (T,) lap length (m)
+
+    @property
+    def num_tracks(self) -> int:
+        return self.sdf.shape[0]
+
+    @property
+    def num_points(self) -> int:
+        return self.line_xy.shape[1]
+
+    @property
+    def ds(self) -> jax.Array:
+        """(T,) spacing of the resampled line (m)."""
+        return self.length / self.num_points
+
+
+def resample_closed(xy: np.ndarray, n: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """Resample a closed polyline (M, 2) (open representation) at n points evenly in arc length.
+
+    Returns (points (n, 2), lap length (m), the arc length of each input point (M,)).
+    Uses a periodic cubic spline through the input points.
+    """
+    from scipy.interpolate import CubicSpline
+
+    xy = np.asarray(xy, dtype=np.float64)
+    closed = np.concatenate([xy, xy[:1]])
+    seg = np.hypot(*np.diff(closed, axis=0).T)
+    if np.any(seg <= 0):
+        keep = np.append(seg > 1e-9, True)[:-1]
+        xy = xy[keep]
+        closed = np.concatenate([xy, xy[:1]])
+        seg = np.hypot(*np.diff(closed, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    spline = CubicSpline(s, closed, bc_type="periodic")
+    # refine the arc length with a dense evaluation of the spline itself
+    dense = np.linspace(0.0, s[-1], 20 * len(xy) + 1)
+    pts = spline(dense)
+    ds_dense = np.hypot(*np.diff(pts, axis=0).T)
+    s_true = np.concatenate([[0.0], np.cumsum(ds_dense)])
+    length = float(s_true[-1])
+    target = np.arange(n) * length / n
+    param = np.interp(target, s_true, dense)
+    s_in = np.interp(s[:-1], dense, s_true)
+    return spline(param), length, s_in
+
+
+def _line_from_raceline(raceline: np.ndarray, sdf: np.ndarray, m: OccupancyMap, n: int):
+    """(n, 7) [s, x, y, psi, kappa, vx, width] from an (M, 7) raceline; also the lap length."""
+    from scipy.interpolate import CubicSpline
+
+    pts, length, s_in = resample_closed(raceline[:, 1:3], n)
+    s = np.arange(n) * length / n
+    closed = np.concatenate([pts, pts[:1]])
+    sp = CubicSpline(np.append(s, length), closed, bc_type="periodic")
+    d1, d2 = sp(s, 1), sp(s, 2)
+    psi = np.arctan2(d1[:, 1], d1[:, 0])
+    kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(
+        np.hypot(d1[:, 0], d1[:, 1]) ** 3, 1e-12
+    )
+    v = np.interp(s, np.append(s_in, length), np.append(raceline[:, 5], raceline[0, 5]))
+    cr = np.floor(m.world_to_cell(pts)).astype(int)
+    h, w = sdf.shape
+    cr[:, 0] = np.clip(cr[:, 0], 0, w - 1)
+    cr[:, 1] = np.clip(cr[:, 1], 0, h - 1)
+    width = sdf[cr[:, 1], cr[:, 0]]
+    psi = (psi + np.pi) % (2 * np.pi) - np.pi
+    return np.stack([s, pts[:, 0], pts[:, 1], psi, kappa, v, width], axis=1), length
+
+
+# ----------------------------------------------------------------------------- registry / files
+
+
+def available_tracks() -> list[str]:
+    """Names of the tracks shipped in the repository's tracks/ folder."""
+    if not TRACKS_DIR.is_dir():
+        return []
+    return sorted(p.name for p in TRACKS_DIR.iterdir() if (p / f"{p.name}_map.yaml").is_file())
+
+
+def _siblings(yaml_path: Path) -> tuple[Path | None, Path | None]:
+    """Centerline / raceline CSVs next to a map yaml, by the f1tenth_racetracks naming."""
+    stem = yaml_path.stem
+    bases = [stem]
+    if stem.endswith("_map"):
+        bases.insert(0, stem[: -len("_map")])
+    center = race = None
+    for b in bases:
+        for cand in (yaml_path.parent / f"{b}_centerline.csv", yaml_path.parent / f"{b}.csv"):
+            if center is None and cand.is_file():
+                center = cand
+        cand = yaml_path.parent / f"{b}_raceline.csv"
+        if race is None and cand.is_file():
+            race = cand
+    return center, race
+
+
+def resolve_track(track: str | os.PathLike) -> Path:
+    """A registry name ("default", "narrow", ...) or a path to a map yaml -> the yaml path."""
+    p = Path(track)
+    if p.suffix in (".yaml", ".yml"):
+        if not p.is_file():
+            raise MapError(f"map yaml not found: {p}")
+        return p
+    name = str(track)
+    cand = TRACKS_DIR / name / f"{name}_map.yaml"
+    if cand.is_file():
+        return cand
+    if p.is_dir():
+        ys = sorted(p.glob("*.yaml"))
+        if len(ys) == 1:
+            return ys[0]
+    known = ", ".join(available_tracks()) or "(none shipped)"
+    raise MapError(f"unknown track {name!r}: not a map yaml path and not one of: {known}")
+
+
+def _cache_dir(yaml_path: Path, m: OccupancyMap) -> Path:
+    h = hashlib.sha1()
+    h.update(yaml_path.read_bytes())
+    if m.image_path is not None:
+        h.update(m.image_path.read_bytes())
+    root = Path(os.environ.get("JAXRACE_CACHE", Path.home() / ".cache" / "jaxrace"))
+    return root / "tracks" / f"{yaml_path.stem}-{h.hexdigest()[:12]}"
+
+
+def load_track(
+    track: str | os.PathLike = DEFAULT_TRACK,
+    num_points: int = DEFAULT_NUM_POINTS,
+    binarize: str = "ros",
+    raceline_kwargs: dict | None = None,
+) -> TrackData:
+    """Load a track by registry name or map yaml path, making what it lacks (cached on disk).
+
+    Order of preference: a raceline CSV next to the yaml; else a raceline made from the
+    centerline CSV next to the yaml; else a centerline extracted from the map itself.
+    """
+    yaml_path = resolve_track(track)
+    m = load_map(yaml_path, binarize=binarize)
+    sdf = distance_field(m)
+    center_csv, race_csv = _siblings(yaml_path)
+    centerline = read_centerline_csv(center_csv) if center_csv is not None else None
+    if race_csv is not None:
+        raceline = read_raceline_csv(race_csv)
+    else:
+        cache = _cache_dir(yaml_path, m)
+        cached_race = cache / "raceline.csv"
+        cached_center = cache / "centerline.csv"
+        if centerline is None and cached_center.is_file():
+            centerline = read_centerline_csv(cached_center)
+        if centerline is None:
+            from jaxrace.centerline import extract_centerline
+
+            centerline = extract_centerline(m)
+            write_centerline_csv(cached_center, centerline)
+        if cached_race.is_file():
+            raceline = read_raceline_csv(cached_race)
+        else:
+            from jaxrace.raceline import raceline_from_centerline
+
+            raceline = raceline_from_centerline(centerline, **(raceline_kwargs or {}))
+            write_raceline_csv(cached_race, raceline)
+    if centerline is None:
+        centerline = np.concatenate(
+            [raceline[:, 1:3], np.zeros((len(raceline), 2))], axis=1
+        )
+    line, length = _line_from_raceline(raceline, sdf, m, num_points)
+    name = yaml_path.parent.name if yaml_path.parent.parent == TRACKS_DIR else yaml_path.stem
+    return TrackData(name, m, sdf, line, length, centerline, raceline)
+
+
+def stack_tracks(tracks: Sequence[TrackData]) -> TrackSet:
+    """Stack host tracks into one device TrackSet, padding maps to a common size."""
+    if not tracks:
+        raise ValueError("stack_tracks needs at least one track")
+    ns = {t.line.shape[0] for t in tracks}
+    if len(ns) != 1:
+        raise ValueError(f"all tracks need the same num_points, got {sorted(ns)}")
+    hmax = max(t.sdf.shape[0] for t in tracks) + 2
+    wmax = max(t.sdf.shape[1] for t in tracks) + 2
+    sdf = np.zeros((len(tracks), hmax, wmax), np.float32)
+    for i, t in enumerate(tracks):
+        h, w = t.sdf.shape
+        sdf[i, 1 : h + 1, 1 : w + 1] = t.sdf
+    line = np.stack([t.line for t in tracks]).astype(np.float32)
+    return TrackSet(
+        sdf=jnp.asarray(sdf),
+        resolution=jnp.asarray([t.map.resolution for t in tracks], jnp.float32),
+        origin=jnp.asarray([t.map.origin for t in tracks], jnp.float32),
+        line_xy=jnp.asarray(line[..., 1:3]),
+        line_psi=jnp.asarray(line[..., 3]),
+        line_kappa=jnp.asarray(line[..., 4]),
+        line_v=jnp.asarray(line[..., 5]),
+        line_width=jnp.asarray(line[..., 6]),
+        length=jnp.asarray([t.length for t in tracks], jnp.float32),
+    )
+
+
+def load_trackset(
+    tracks: str | os.PathLike | Sequence[str | os.PathLike] = DEFAULT_TRACK,
+    num_points: int = DEFAULT_NUM_POINTS,
+    binarize: str = "ros",
+) -> tuple[TrackSet, list[TrackData]]:
+    """Load one or several tracks and stack them; returns (device TrackSet, host TrackData list)."""
+    if isinstance(tracks, (str, os.PathLike)):
+        tracks = [tracks]
+    data = [load_track(t, num_points=num_points, binarize=binarize) for t in tracks]
+    return stack_tracks(data), data
+
+
+# ----------------------------------------------------------------------------- jitted lookups
+
+
+def cell_index(ts: TrackSet, track_id: jax.Array, xy: jax.Array) -> jax.Array:
+    """Flat index into `ts.sdf` of the cell holding world points xy (..., 2); nearest cell.
+
+    Points outside the map land in the zero border, so they read as obstacles.
+    """
+    _, hp, wp = ts.sdf.shape
+    o = ts.origin[track_id]
+    inv_res = 1.0 / ts.resolution[track_id]
+    c, s = jnp.cos(o[2]), jnp.sin(o[2])
+    dx = xy[..., 0] - o[0]
+    dy = xy[..., 1] - o[1]
+    u = (dx * c + dy * s) * inv_res
+    v = (-dx * s + dy * c) * inv_res
+    col = jnp.clip(jnp.floor(u).astype(jnp.int32) + 1, 0, wp - 1)
+    row = jnp.clip(jnp.floor(v).astype(jnp.int32) + 1, 0, hp - 1)
+    return (track_id * hp + row) * wp + col
+
+
+def distance_at(ts: TrackSet, track_id: jax.Array, xy: jax.Array) -> jax.Array:
+    """Distance field (m) at world points xy (..., 2) of track `track_id` (nearest cell)."""
+    idx = cell_index(ts, track_id, xy)
+    return jnp.take(ts.sdf.reshape(-1), idx, mode="clip")

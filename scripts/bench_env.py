@@ -1,0 +1,81 @@
+"""Benchmark the two-car env: env steps/s (both cars' scans, physics, collisions, reward, reset).
+
+Each timed call is one jitted lax.scan of `repeats` VecEnv steps with random actions drawn in
+the scan; compile time is measured apart. The last line printed is one JSON object
+{"device": str, "results": [{"mode": "obs" | "full", "num_envs", "env_steps_per_s",
+"compile_s"}, ...]}.
+
+    python scripts/bench_env.py --json [--track default] [--sizes 1,64,1024,4096]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+from jaxrace.env import EnvConfig, RaceEnv
+from jaxrace.track import load_trackset
+from jaxrace.wrappers import VecEnv
+
+
+def bench(mode: str, n: int, ts, min_time: float, iterations: int | None):
+    kw = {} if iterations is None else {"lidar_iterations": iterations}
+    env = RaceEnv(EnvConfig(scan_mode=mode, **kw))
+    venv = VecEnv(env, n)
+    params = env.default_params(ts)
+    repeats = max(4, min(200, 8192 // n))
+    obs, state = jax.jit(venv.reset)(jax.random.PRNGKey(0), params)
+
+    def body(carry, key):
+        state, acc = carry
+        k1, k2 = jax.random.split(key)
+        act = jax.random.uniform(k1, (n, env.num_agents, 2), minval=-1.0, maxval=1.0)
+        obs, state, rew, done, info = venv.step(k2, state, act, params)
+        return (state, acc + rew.sum() + obs.sum() * 1e-9), None
+
+    @jax.jit
+    def run(state, key):
+        (state, acc), _ = jax.lax.scan(body, (state, 0.0), jax.random.split(key, repeats))
+        return state, acc
+
+    t0 = time.perf_counter()
+    state, acc = jax.block_until_ready(run(state, jax.random.PRNGKey(1)))
+    compile_s = time.perf_counter() - t0
+    calls, t0 = 0, time.perf_counter()
+    while True:
+        state, acc = jax.block_until_ready(run(state, jax.random.PRNGKey(calls + 2)))
+        calls += 1
+        el = time.perf_counter() - t0
+        if el >= min_time:
+            break
+    return {"mode": mode, "num_envs": n, "env_steps_per_s": round(n * repeats * calls / el, 1),
+            "compile_s": round(compile_s, 3)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--track", default="default")
+    ap.add_argument("--sizes", default="1,64,1024,4096")
+    ap.add_argument("--modes", default="obs,full")
+    ap.add_argument("--min-time", type=float, default=3.0)
+    ap.add_argument("--iterations", type=int, default=None, help="LiDAR marching budget")
+    ap.add_argument("--json", action="store_true", help="print only the JSON line")
+    args = ap.parse_args()
+    ts, _ = load_trackset(args.track)
+    results = []
+    for mode in args.modes.split(","):
+        for n in (int(s) for s in args.sizes.split(",")):
+            r = bench(mode, n, ts, args.min_time, args.iterations)
+            results.append(r)
+            if not args.json:
+                print(json.dumps(r), flush=True)
+    print(json.dumps({"device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
+                      "track": args.track, "results": results}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""Benchmark the simulator core: LiDAR scans/s and vehicle steps/s for N vmapped cars.
+
+Compile time is measured apart from run time. Each timed call runs `repeats` scans (or steps) of
+N cars inside one jitted lax.scan, over poses drawn on the track's free space, so the figures are
+device throughput, not Python dispatch. The last line printed is one JSON object:
+{"device": str, "results": [{"what", "beams", "num_envs", "per_s", "compile_s", ...}, ...]}.
+A naive fixed 24-step sphere trace is measured in the same run as the baseline.
+
+    python scripts/bench_sim.py --json [--track default] [--sizes 1,64,1024,4096]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrace import dynamics, lidar
+from jaxrace.params import VehicleParams
+from jaxrace.track import load_trackset
+
+
+def free_poses(td, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n random poses [x, y, yaw] on free cells at least 0.3 m from walls."""
+    rows, cols = np.nonzero(td.sdf > 0.3)
+    pick = rng.integers(0, len(rows), n)
+    xy = td.map.cell_to_world(np.stack([cols[pick] + 0.5, rows[pick] + 0.5], 1))
+    return np.concatenate([xy, rng.uniform(-np.pi, np.pi, (n, 1))], 1).astype(np.float32)
+
+
+def timed(fn, args, min_time: float):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    calls, t0 = 0, time.perf_counter()
+    while True:
+        jax.block_until_ready(fn(*args))
+        calls += 1
+        el = time.perf_counter() - t0
+        if el >= min_time:
+            return compile_s, el / calls
+
+
+def bench_scan(ts, poses, spec, repeats, min_time):
+    """(compile_s, scans/s) for scans of poses (repeats, N, 3) against the map and one other car."""
+
+    def one(carry, p):
+        opp = p[::-1]  # every car sees another car's box
+        r = jax.vmap(lambda a, b: lidar.scan(ts, jnp.int32(0), a, spec, b[None]))(p, opp)
+        return carry + r.sum(), None
+
+    fn = jax.jit(lambda ps: jax.lax.scan(one, 0.0, ps)[0])
+    c, dt = timed(fn, (poses,), min_time)
+    return c, poses.shape[0] * poses.shape[1] / dt
+
+
+def bench_vehicle(n, repeats, min_time):
+    p = VehicleParams()
+    key = jax.random.PRNGKey(0)
+    state = jax.vmap(lambda q: dynamics.reset_state(q))(jnp.zeros((n, 3)))
+    acts = jax.random.uniform(key, (repeats, n, 2), minval=jnp.array([-0.34, 0.0]),
+                              maxval=jnp.array([0.34, 3.0]))
+
+    def one(s, a):
+        return jax.vmap(lambda si, ai: dynamics.step(si, ai, p))(s, a), None
+
+    fn = jax.jit(lambda s, a: jax.lax.scan(one, s, a)[0].x.sum())
+    c, dt = timed(fn, (state, acts), min_time)
+    return c, n * repeats / dt
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--track", default="default")
+    ap.add_argument("--sizes", default="1,64,1024,4096")
+    ap.add_argument("--min-time", type=float, default=2.0, help="seconds per measurement")
+    ap.add_argument("--iterations", type=int, default=lidar.LidarSpec().iterations)
+    ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--json", action="store_true", help="print only the JSON line")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    ts, data = load_trackset(args.track)
+    rng = np.random.default_rng(0)
+    results = []
+
+    def log(r):
+        results.append(r)
+        if not args.json:
+            print(json.dumps(r))
+
+    configs = [("scan", 1080, 1, args.iterations), ("scan", 108, 10, args.iterations)]
+    if not args.no_baseline:
+        configs += [("scan_naive24", 1080, 1, 24), ("scan_naive24", 108, 10, 24)]
+    for what, beams, stride, iters in configs:
+        spec = lidar.LidarSpec(stride=stride, iterations=iters)
+        for n in sizes:
+            repeats = max(1, min(64, 65536 // (n * max(beams // 108, 1))))
+            poses = free_poses(data[0], repeats * n, rng).reshape(repeats, n, 3)
+            c, per_s = bench_scan(ts, jnp.asarray(poses), spec, repeats, args.min_time)
+            log({"what": "scan" if what == "scan" else what, "beams": beams, "num_envs": n,
+                 "per_s": round(per_s, 1), "compile_s": round(c, 3), "iterations": iters})
+    for n in sizes:
+        repeats = max(1, min(256, 262144 // n))
+        c, per_s = bench_vehicle(n, repeats, args.min_time)
+        log({"what": "vehicle_step", "beams": None, "num_envs": n, "per_s": round(per_s, 1),
+             "compile_s": round(c, 3)})
+    out = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
+           "track": args.track, "results": results}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
