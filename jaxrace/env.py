@@ -208,7 +208,7 @@ class RaceEnv:
             cars=cars, vehicle=vehicle, track_id=track_id, s=s_p, idx=idx, lat=lat_p,
             race_pos=race0, start_pos=race0, lap_start_t=jnp.zeros((a,), f),
             last_lap_time=jnp.zeros((a,), f), laps=jnp.zeros((a,), jnp.int32),
-            lead=self._gaps(race0) > 0, overtakes=jnp.zeros((a,), jnp.int32),
+            lead=self._gaps(race0) < 0, overtakes=jnp.zeros((a,), jnp.int32),
             prev_action=jnp.zeros((a, 2), f), lidar_noise=noise, lidar_dropout=dropout,
             odom_noise=odom, time=jnp.zeros((), f), steps=jnp.zeros((), jnp.int32),
             done=jnp.zeros((), bool), ep_return=jnp.zeros((a,), f),

@@ -17,7 +17,11 @@ TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(a):
-    """Wrap angle(s) ``a`` (rad) into [-π, π). Works on floats, numpy and JAX arrays (jit-safe)."""
+    """Wrap angle(s) ``a`` (rad) into [-π, π). Works on floats, numpy and JAX arrays (jit-safe).
+
+    Exact range, dtype kept; the result is rounded to about ulp(π) (2.4e-7 rad in float32), so
+    code that wraps every step should pass in-range values through unchanged (see dynamics.step).
+    """
     # the second % folds r == 2π (float rounding for tiny negative inputs) to 0; keeps the dtype
     return (a + PI) % TWO_PI % TWO_PI - PI
 

@@ -76,7 +76,9 @@ class VehicleLimits:
     ay = v^2|kappa| uses up the longitudinal capacity:
       combine="shared": a_avail = (cap^e - ay^e)^(1/e)          (one grip pool of size cap(v))
       combine="scaled": a_avail = cap * (1 - (ay/ay_max)^e)^(1/e) (TUM ggv style)
-    Driving: a = max(a_avail, 0) - drag v^2; braking: b = max(a_avail, 0) + drag v^2.
+    Driving: a = max(a_avail - drag v^2, 0); braking: b = max(a_avail, 0) + drag v^2. So the
+    forward pass never lowers the speed (where the tyres cannot beat drag, the speed is held,
+    as in the shipped files); only braking ahead of a corner does.
 
     The defaults reproduce the shipped f1tenth_racetracks racelines: fitted on their files
     (accelerating rows give ax = 8 - 0.5 v - 0.02416 v^2 - ay with rms error 1e-6 m/s^2, the
@@ -119,7 +121,7 @@ class VehicleLimits:
     def accel(self, v: float, ay: float) -> float:
         """Largest forward acceleration [m/s^2] at speed v [m/s] and lateral accel ay."""
         cap = self.ax_max - self.ax_speed_slope * v
-        return self._avail(cap, ay) - self.drag * v * v
+        return max(self._avail(cap, ay) - self.drag * v * v, 0.0)
 
     def decel(self, v: float, ay: float) -> float:
         """Largest deceleration magnitude [m/s^2] (positive) at speed v and lateral accel ay."""
@@ -447,51 +449,106 @@ def bounds_from_map(ref: Reference, occ_map, need: float, edt: np.ndarray | None
 # --------------------------------------------------------------------------- the IQP
 
 
-def _curv_and_jac(p, nrm, alpha, k1, k2, jac=True):
+def _curvature_terms(p, nrm, alpha, k1, k2):
+    """Curvature at the knots and its partial derivatives w.r.t. x', y', x'', y''."""
     r = p + alpha[:, None] * nrm
     d1 = k1 @ r
     d2 = k2 @ r
     q = d1[:, 0] ** 2 + d1[:, 1] ** 2
     q15 = q**1.5
     kap = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / q15
-    if not jac:
-        return kap, np.sqrt(q), None
-    a = d2[:, 1] / q15 - 3.0 * kap * d1[:, 0] / q
-    b = -d2[:, 0] / q15 - 3.0 * kap * d1[:, 1] / q
-    c = -d1[:, 1] / q15
-    d = d1[:, 0] / q15
-    nx = sp.diags(nrm[:, 0])
-    ny = sp.diags(nrm[:, 1])
-    jmat = (sp.diags(a) @ k1 @ nx + sp.diags(b) @ k1 @ ny
-            + sp.diags(c) @ k2 @ nx + sp.diags(d) @ k2 @ ny)
-    return kap, np.sqrt(q), jmat.tocsc()
+    ga = d2[:, 1] / q15 - 3.0 * kap * d1[:, 0] / q
+    gb = -d2[:, 0] / q15 - 3.0 * kap * d1[:, 1] / q
+    gc = -d1[:, 1] / q15
+    gd = d1[:, 0] / q15
+    return kap, np.sqrt(q), (ga, gb, gc, gd)
 
 
-def _solve_qp(P, q, A, lo, hi, x0=None, eps=1e-7):
-    import osqp
+def _shift(n: int, k: int) -> sp.csr_matrix:
+    """(S x)_i = x_{(i + k) mod n}."""
+    i = np.arange(n)
+    return sp.csr_matrix((np.ones(n), (i, (i + k) % n)), shape=(n, n))
 
-    solver = osqp.OSQP()
-    solver.setup(P=sp.triu(P).tocsc(), q=q, A=A.tocsc(), l=lo, u=hi, verbose=False,
-                 eps_abs=eps, eps_rel=eps, max_iter=20000, polishing=True,
-                 polish_refine_iter=5, adaptive_rho=True)
-    if x0 is not None:
-        solver.warm_start(x=x0)
-    res = solver.solve()
-    status = str(res.info.status)
-    if res.x is None or "infeasible" in status or not np.all(np.isfinite(res.x)):
-        raise RacelineError(f"QP solver failed: {status}")
-    return np.asarray(res.x, dtype=np.float64), status
+
+class _SparseQP:
+    """Sparse Clarabel model of one linearised minimum-curvature QP.
+
+    Variables z = [d (alpha step), Mx, My (second-derivative changes), k (linearised
+    curvature)], each (N,). Equalities: A3 Mx = B2 (nx * d), A3 My = B2 (ny * d) (the
+    periodic (1, 4, 1) spline system, B2 = 6 * second difference) and k = kappa0 + grad .
+    (x', y', x'', y'') changes, with x' change = C1 (nx d) - S Mx / 12. Objective:
+    sum w_i k_i^2 + ridge |d|^2. Inequalities: box on d, optional |k| <= kappa_max.
+    Every row has <= 10 non-zeros, so a solve costs O(N).
+    """
+
+    def __init__(self, nrm: np.ndarray, kappa_max: float | None):
+        n = len(nrm)
+        self.n = n
+        sm, s0, spl = _shift(n, -1), sp.identity(n, format="csr"), _shift(n, 1)
+        self.a3 = (sm + 4.0 * s0 + spl).tocsr()
+        self.b2 = (6.0 * (sm - 2.0 * s0 + spl)).tocsr()
+        self.c1 = (0.5 * (spl - sm)).tocsr()
+        self.sd = (spl - sm).tocsr()
+        self.nx = sp.diags(nrm[:, 0])
+        self.ny = sp.diags(nrm[:, 1])
+        self.kappa_max = kappa_max
+
+    def solve(self, kap, grads, wgt, lo, hi, ridge):
+        import clarabel
+
+        n = self.n
+        ga, gb, gc, gd = (sp.diags(g) for g in grads)
+        z = sp.csr_matrix((n, n))
+        eye = sp.identity(n, format="csr")
+        row1 = sp.hstack([-self.b2 @ self.nx, self.a3, z, z])
+        row2 = sp.hstack([-self.b2 @ self.ny, z, self.a3, z])
+        g_d = ga @ self.c1 @ self.nx + gb @ self.c1 @ self.ny
+        g_x = -(ga @ self.sd) / 12.0 + gc
+        g_y = -(gb @ self.sd) / 12.0 + gd
+        row3 = sp.hstack([-g_d, -g_x, -g_y, eye])
+        blocks = [row1, row2, row3]
+        b = [np.zeros(n), np.zeros(n), kap]
+        cones = [clarabel.ZeroConeT(3 * n)]
+        box = sp.hstack([eye, z, z, z])
+        blocks += [box, -box]
+        b += [hi, -lo]
+        ineq = 2 * n
+        if self.kappa_max is not None:
+            kb = sp.hstack([z, z, z, eye])
+            blocks += [kb, -kb]
+            b += [np.full(n, self.kappa_max), np.full(n, self.kappa_max)]
+            ineq += 2 * n
+        cones.append(clarabel.NonnegativeConeT(ineq))
+        A = sp.vstack(blocks).tocsc()
+        P = sp.block_diag([ridge * 2.0 * eye, 1e-12 * eye, 1e-12 * eye, sp.diags(2.0 * wgt)]).tocsc()
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.max_iter = 200
+        solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), np.zeros(4 * n), A, np.concatenate(b),
+                                        cones, settings)
+        res = solver.solve()
+        status = str(res.status)
+        x = np.asarray(res.x, dtype=np.float64)
+        if status not in ("Solved", "AlmostSolved") or not np.all(np.isfinite(x)):
+            raise RacelineError(f"QP solver (Clarabel) failed: {status}")
+        return x[:n], x[3 * n:], status
 
 
 def min_curvature_offsets(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max: float | None = None,
-                          max_iter: int = 40, tol_kappa: float = 0.01, tol_step: float = 1e-3,
-                          damping=(0.5, 0.75), ridge: float = 1e-6, full_jacobian: bool = True):
+                          max_iter: int = 60, tol_kappa: float = 0.01, tol_step: float = 2e-3,
+                          trust: float = 0.25, ridge: float = 1e-6, full_jacobian: bool = True,
+                          verbose: bool = False):
     """Iterative minimum-curvature QP: offsets alpha (N,) [m] along ref.n within [lo, hi].
 
+    Each iteration linearises kappa at the current line and solves the sparse QP for the
+    step, limited to |step| <= trust radius (initially `trust` [m]): the step is kept if the
+    true objective sum(ds kappa^2) drops by at least 10% of the predicted drop, and the
+    radius grows or shrinks with the agreement (the damping of the first iterations).
     kappa_max [1/m]: optional bound |kappa_lin| <= kappa_max (linearised, e.g. the car's
-    turning limit). Iterates until the linearisation error max|kappa_lin - kappa| <= tol_kappa
-    [1/m] and the step max|d alpha| <= tol_step [m]; the first steps are scaled by `damping`.
-    Returns (alpha, info) with info keys iterations, lin_error, status.
+    turning limit). Stops when the linearisation error max|kappa_lin - kappa| <= tol_kappa
+    [1/m] and the step max|d alpha| <= tol_step [m].
+    full_jacobian=False freezes the first derivatives (Heilmeier's linearisation).
+    Returns (alpha, info) with info keys iterations, lin_error, status, objective.
     """
     nn = len(ref.p)
     lo = np.asarray(lo, dtype=np.float64)
@@ -499,39 +556,44 @@ def min_curvature_offsets(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_
     if lo.shape != (nn,) or hi.shape != (nn,) or np.any(lo > hi + 1e-12):
         raise RacelineError("bounds must be (N,) arrays with lo <= hi")
     k1, k2 = _spline_matrices(nn)
+    qp = _SparseQP(ref.n, kappa_max)
     alpha = np.clip(np.zeros(nn), lo, hi)
-    eye = sp.identity(nn, format="csc")
     lin_err = np.inf
     status = ""
+    radius = float(trust)
     it = 0
+    kap, speed, grads = _curvature_terms(ref.p, ref.n, alpha, k1, k2)
     for it in range(1, max_iter + 1):
-        kap, speed, jmat = _curv_and_jac(ref.p, ref.n, alpha, k1, k2)
-        if not full_jacobian:  # Heilmeier: first derivatives frozen
-            d1 = k1 @ (ref.p + alpha[:, None] * ref.n)
-            q15 = (d1[:, 0] ** 2 + d1[:, 1] ** 2) ** 1.5
-            nx, ny = sp.diags(ref.n[:, 0]), sp.diags(ref.n[:, 1])
-            jmat = (sp.diags(-d1[:, 1] / q15) @ k2 @ nx + sp.diags(d1[:, 0] / q15) @ k2 @ ny).tocsc()
-        wgt = speed * ref.h  # ~ ds_i [m], so the objective approximates the integral of kappa^2 ds
-        scale = 1.0 / max(float(np.sum(wgt * kap**2)), 1e-9)
-        wj = sp.diags(wgt * scale) @ jmat
-        # minimise sum w (kap + J d)^2 over d = alpha_new - alpha
-        P = 2.0 * (jmat.T @ wj) + 2.0 * ridge * eye
-        qv = 2.0 * (wj.T @ kap)
-        A = eye
-        l_b, u_b = lo - alpha, hi - alpha
-        if kappa_max is not None:
-            A = sp.vstack([eye, jmat]).tocsc()
-            l_b = np.r_[l_b, -kappa_max - kap]
-            u_b = np.r_[u_b, kappa_max - kap]
-        delta, status = _solve_qp(P.tocsc(), qv, A, l_b, u_b)
-        delta = np.clip(delta, lo - alpha, hi - alpha)
-        f = damping[it - 1] if it - 1 < len(damping) else 1.0
-        step = f * delta
-        kap_lin = kap + jmat @ step
-        alpha = alpha + step
-        kap_new, _, _ = _curv_and_jac(ref.p, ref.n, alpha, k1, k2, jac=False)
-        lin_err = float(np.max(np.abs(kap_lin - kap_new)))
-        if it > len(damping) and lin_err <= tol_kappa and np.max(np.abs(step)) <= tol_step:
+        if not full_jacobian:
+            grads = (np.zeros(nn), np.zeros(nn), grads[2], grads[3])
+        wgt = speed * ref.h  # ~ ds_i [m]: the objective approximates the integral of kappa^2 ds
+        f0 = float(np.sum(wgt * kap**2))
+        wn = wgt / max(f0, 1e-12)
+        lo_s = np.maximum(lo - alpha, -radius)
+        hi_s = np.minimum(hi - alpha, radius)
+        step, kap_lin, status = qp.solve(kap, grads, wn, lo_s, hi_s, ridge)
+        step = np.clip(step, lo_s, hi_s)
+        kap_lin = kap + (kap_lin - kap)  # linearised curvature at the step
+        trial = alpha + step
+        kap_t, speed_t, grads_t = _curvature_terms(ref.p, ref.n, trial, k1, k2)
+        pred = f0 - float(np.sum(wgt * kap_lin**2))
+        actual = f0 - float(np.sum(wgt * kap_t**2))
+        rho = actual / pred if pred > 1e-15 * max(f0, 1e-12) else (1.0 if actual >= 0 else -1.0)
+        smax = float(np.max(np.abs(step)))
+        lin_err = float(np.max(np.abs(kap_lin - kap_t)))
+        accepted = rho > 0.1
+        if verbose:
+            print(f"iqp {it}: radius {radius:.3f} step {smax:.4f} rho {rho:.3f} lin_err {lin_err:.4f} "
+                  f"obj {f0:.5f}->{f0 - actual:.5f} max|k| {np.max(np.abs(kap_t)):.3f}")
+        if accepted:
+            alpha, kap, speed, grads = trial, kap_t, speed_t, grads_t
+            if lin_err <= tol_kappa and smax <= tol_step:
+                break
+        if rho < 0.25:
+            radius = max(0.25 * smax, 1e-4)
+        elif rho > 0.75 and smax >= 0.99 * radius:
+            radius = min(2.0 * radius, 4.0)
+        if radius <= 1e-4 and not accepted:
             break
     return alpha, {"iterations": it, "lin_error": lin_err, "status": status}
 

@@ -22,3 +22,42 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def shared_dir() -> Path:
     return shared_path()
+
+
+def make_ring_track(folder: Path, radius: float = 6.0, width: float = 2.2, res: float = 0.05,
+                    name: str = "ring") -> Path:
+    """Write a ring track (map yaml + png, centerline and raceline CSVs); returns the yaml path.
+
+    The centre of the ring is the world origin; the raceline is the centre circle, CCW.
+    """
+    import numpy as np
+    from PIL import Image
+
+    from jaxrace.trackio import write_centerline_csv, write_raceline_csv
+
+    folder.mkdir(parents=True, exist_ok=True)
+    half = radius + width / 2 + 1.0
+    n = int(round(2 * half / res))
+    c = (np.arange(n) + 0.5) * res - half
+    xx, yy = np.meshgrid(c, c[::-1])  # image row 0 = top = highest y
+    rr = np.hypot(xx, yy)
+    free = (rr > radius - width / 2) & (rr < radius + width / 2)
+    Image.fromarray(np.where(free, 255, 0).astype(np.uint8)).save(folder / f"{name}_map.png")
+    (folder / f"{name}_map.yaml").write_text(
+        f"image: {name}_map.png\nresolution: {res}\norigin: [{-half}, {-half}, 0.0]\n"
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
+    )
+    m = 400
+    th = np.arange(m) * 2 * np.pi / m
+    cl = np.stack([radius * np.cos(th), radius * np.sin(th), np.full(m, width / 2),
+                   np.full(m, width / 2)], 1)
+    write_centerline_csv(folder / f"{name}_centerline.csv", cl)
+    rl = np.stack([th * radius, radius * np.cos(th), radius * np.sin(th), th + np.pi / 2,
+                   np.full(m, 1 / radius), np.full(m, 3.0), np.zeros(m)], 1)
+    write_raceline_csv(folder / f"{name}_raceline.csv", rl)
+    return folder / f"{name}_map.yaml"
+
+
+@pytest.fixture(scope="session")
+def ring_yaml(tmp_path_factory) -> Path:
+    return make_ring_track(tmp_path_factory.mktemp("ring"))

@@ -22,11 +22,10 @@ causal: the estimate after an event uses that event and earlier ones only. The R
 
 from __future__ import annotations
 
-import dataclasses
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -34,10 +33,29 @@ from . import ukf as U
 from .settings import REAL_CAR, PoseSettings
 
 __all__ = [
-    "LOG_COLUMNS", "PAPER_ROWS", "PAPER_TABLE", "PoseLog", "read_log", "parse_rows", "Event",
-    "lidar_event", "camera_event", "depth_is_valid", "log_events", "Replay", "run_events",
-    "replay_log", "rmse", "single_sensor_rmse", "rts_smooth", "evaluate_log", "sensor_fit",
-    "CALIB_GRID", "cross_validate", "calibrate", "plot_log",
+    "CALIB_GRID",
+    "LOG_COLUMNS",
+    "PAPER_ROWS",
+    "PAPER_TABLE",
+    "Event",
+    "PoseLog",
+    "Replay",
+    "calibrate",
+    "camera_event",
+    "cross_validate",
+    "depth_is_valid",
+    "evaluate_log",
+    "lidar_event",
+    "log_events",
+    "parse_rows",
+    "plot_log",
+    "read_log",
+    "replay_log",
+    "rmse",
+    "rts_smooth",
+    "run_events",
+    "sensor_fit",
+    "single_sensor_rmse",
 ]
 
 LOG_COLUMNS = (
@@ -375,7 +393,7 @@ def evaluate_log(log: PoseLog, s: PoseSettings = REAL_CAR, rows=None, smoother=F
     res["ukf"] = list(rmse(rep.x[sc], log.gt[sc]))
     err = np.hypot(*(rep.x[sc, :2] - log.gt[sc]).T)
     late = (log.t[sc] - log.t[0]) > skip_first_s
-    out = {"rmse": res, "rows": int(len(sc)), "file": Path(log.path).name,
+    out = {"rmse": res, "rows": len(sc), "file": Path(log.path).name,
            "max_error": float(err[late].max()) if late.any() else float("nan"),
            "n_rejected_lidar": int(np.sum(log.is_lidar[:len(rep.x)] & ~rep.accepted
                                           & ~rep.reinit)),
@@ -451,9 +469,10 @@ def sensor_fit(log: PoseLog, s: PoseSettings = REAL_CAR, use=None,
 
     ds0, ds2 = sig_ml(d_res - depth_offset, rc[rd])
     ys0, ys2 = sig_ml(y_res[y_in] - yolo_bias, rc[y_in])
-    return dict(lidar_mount=tuple(float(v) for v in ml), lidar_sigma=lsig, camera_mount=cm,
-                bearing_sigma=bsig, depth_offset=depth_offset, depth_sigma0=ds0,
-                depth_sigma_r2=ds2, yolo_bias=yolo_bias, yolo_sigma0=ys0, yolo_sigma_r2=ys2)
+    return {"lidar_mount": tuple(float(v) for v in ml), "lidar_sigma": lsig,
+            "camera_mount": cm, "bearing_sigma": bsig, "depth_offset": depth_offset,
+            "depth_sigma0": ds0, "depth_sigma_r2": ds2, "yolo_bias": yolo_bias,
+            "yolo_sigma0": ys0, "yolo_sigma_r2": ys2}
 
 
 CALIB_GRID = {
@@ -467,9 +486,9 @@ CALIB_GRID = {
 
 def _settings_from(base: PoseSettings, fit: dict, hp: dict) -> PoseSettings:
     s = base.replace(**fit)
-    kw = dict(q_acc=float(hp["q_acc"]), bias_states=bool(hp["bias_states"]),
-              depth_sigma0=s.depth_sigma0 + hp["range_inflation"],
-              yolo_sigma0=s.yolo_sigma0 + hp["range_inflation"])
+    kw = {"q_acc": float(hp["q_acc"]), "bias_states": bool(hp["bias_states"]),
+          "depth_sigma0": s.depth_sigma0 + hp["range_inflation"],
+          "yolo_sigma0": s.yolo_sigma0 + hp["range_inflation"]}
     if hp["bias_states"]:
         kw["q_bias"] = float(hp["q_bias"])
     return s.replace(**kw)

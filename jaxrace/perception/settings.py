@@ -13,7 +13,7 @@ paper's run, is kept for scoring), by ``jaxrace.perception.logs.calibrate``; re-
    (x, yaw) from the bearings, depth offset / YOLO bias as mean range residuals from the camera
    mount (depth only on rows with a real depth reading), range noise ``sigma0 + sigma_r2 r^2``
    by maximum likelihood, LiDAR and bearing noise as residual RMS.
-2. Structure and noise hyperparameters by grid search (``logs.CALIB_GRID``, 60 points)
+2. Structure and noise hyperparameters by grid search (``logs.CALIB_GRID``, 72 points)
    minimising the causal filter's RMSE x + y under 2-fold blocked cross-validation in time
    (fit on one half of the run, score the other). The in-sample RMSE prefers trusting the
    camera ranges fully; cross-validation shows their bias drifts between the near and far half
@@ -31,7 +31,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-__all__ = ["PoseSettings", "REAL_CAR", "CALIBRATED_FIELDS"]
+__all__ = ["CALIBRATED_FIELDS", "REAL_CAR", "PoseSettings"]
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ class PoseSettings:
         if self.lidar_sigma == 0 or self.bearing_sigma == 0:
             raise ValueError("lidar_sigma and bearing_sigma must be > 0")
 
-    def replace(self, **kw) -> "PoseSettings":
+    def replace(self, **kw) -> PoseSettings:
         """Copy with some fields changed (validated)."""
         return dataclasses.replace(self, **kw)
 

@@ -2,20 +2,25 @@
 
 Every function takes ``xp`` (``numpy`` or ``jax.numpy``) and is pure: the same code runs on the
 car (numpy only; this module imports no JAX at top level) and in the vmapped simulation study
-(``jax.jit`` / ``jax.vmap`` over thousands of filters; use float64 via
-``jax.experimental.enable_x64()`` when comparing with filterpy). There is no Python control flow
+(``jax.jit`` / ``jax.vmap`` over thousands of filters; use float64 via ``jax.enable_x64(True)``
+(jax 0.10; older: ``jax.experimental.enable_x64()``) when comparing with filterpy). There is no Python control flow
 on array values: branches are ``xp.where`` selections.
 
 Conventions
 -----------
 * State ``x = [px, py, vx, vy]``: opponent position [m] and velocity [m/s] in the ego ``base_link``
-  frame (x forward, y left). Angles in radians, wrapped to [-pi, pi).
+  frame (x forward, y left), constant-velocity model (the paper's). With
+  ``settings.bias_states`` (the calibrated real-car default) two random-walk states
+  ``[b_yolo, b_depth]`` [m] are appended: slowly drifting camera range biases that the accurate
+  LiDAR keeps calibrated online. Angles in radians, wrapped to [-pi, pi).
 * Sigma points: scaled unscented transform (Wan & van der Merwe 2000; alpha, beta, kappa), order
   ``x, x + columns of chol((n+lambda) P), x - columns`` (identical to filterpy's
   ``MerweScaledSigmaPoints``, whose upper-triangular rows are our lower-triangular columns).
 * Additive noise: ``P- = sum Wc (chi - x-)(chi - x-)^T + Q``; update draws its sigma points from the
   predicted ``(x-, P-)``, which is what filterpy does when it redraws ``sigmas_f`` at the end of
-  ``predict``; both therefore give the same numbers.
+  ``predict``; both therefore give the same numbers. ``ukf_update(..., sigmas=chi)`` instead
+  reuses the propagated points (the textbook variant; the reference step vectors in the
+  project notes were computed that way).
 * Measurement vectors have a fixed length ``NZ = 3`` so every sensor goes through one jittable
   step; unused components are masked out exactly (zero gain, not merely large variance):
 
@@ -23,7 +28,8 @@ Conventions
   sensor id     z                                 model
   ============  ===============================  =======================================
   ``LIDAR=0``   ``(x_s, y_s, -)``                 centre in the LiDAR frame
-  ``CAMERA=1``  ``(r_yolo, bearing, r_depth)``    ranges and bearing from the camera mount
+  ``CAMERA=1``  ``(r_yolo, bearing, r_depth)``    ranges and bearing from the camera mount:
+                                                  ``r + yolo_bias``, ``r - depth_offset``
   ============  ===============================  =======================================
 
   A YOLO-only reading masks ``r_depth``; a depth-only reading masks ``r_yolo``.
@@ -42,7 +48,8 @@ opponent's velocity relative to the ego, expressed in the ego frame.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -52,12 +59,39 @@ NZ = 3  # fixed measurement length (see module docstring)
 NX = 4  # kinematic state length; +2 camera range-bias states if settings.bias_states
 
 __all__ = [
-    "LIDAR", "CAMERA", "NZ", "NX", "state_dim", "wrap_angle", "merwe_weights", "sigma_points",
-    "unscented_transform", "ukf_predict", "ukf_update", "UpdateInfo", "cv_transition",
-    "cv_process_noise", "ego_motion_compensate", "ego_transform", "to_sensor_frame", "from_sensor_frame",
-    "h_lidar", "h_yolo", "h_depth", "h_camera", "mahalanobis2", "gate_candidates",
-    "predict_measurement", "measurement_noise", "init_from_measurement", "TrackState",
-    "StepInfo", "init_state", "tracker_predict", "tracker_step", "jax_tracker_step",
+    "CAMERA",
+    "LIDAR",
+    "NX",
+    "NZ",
+    "StepInfo",
+    "TrackState",
+    "UpdateInfo",
+    "cv_process_noise",
+    "cv_transition",
+    "ego_motion_compensate",
+    "ego_transform",
+    "from_sensor_frame",
+    "gate_candidates",
+    "h_camera",
+    "h_depth",
+    "h_lidar",
+    "h_yolo",
+    "init_from_measurement",
+    "init_state",
+    "jax_tracker_step",
+    "mahalanobis2",
+    "measurement_noise",
+    "merwe_weights",
+    "predict_measurement",
+    "sigma_points",
+    "state_dim",
+    "to_sensor_frame",
+    "tracker_predict",
+    "tracker_step",
+    "ukf_predict",
+    "ukf_update",
+    "unscented_transform",
+    "wrap_angle",
 ]
 
 
@@ -472,7 +506,7 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     am = _angle_mask(sensor, xp)
     xpr, Ppr = _prior(state, t, s, ego, xp)
     R = measurement_noise(xpr, sensor, s, xp)
-    hx = lambda sig: _hx(sig, sensor, s, xp)  # noqa: E731
+    hx = lambda sig: _hx(sig, sensor, s, xp)
     zp, S, _ = predict_measurement(xpr, Ppr, hx, R, s.alpha, s.beta, s.kappa, am, xp)
     k, _, _ = gate_candidates(zp, S, Z, valid, math.inf, am, mask, xp)
     z = Z[k]
@@ -496,6 +530,7 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     P0 = xp.where(bias_block, Ppr, _p0(s, xp))
     x_new = xp.where(reinit, x0, xp.where(accept, xu, xpr))
     P_new = xp.where(reinit, P0, xp.where(accept, Pu, Ppr))
+    P_new = 0.5 * (P_new + P_new.T)  # keep P symmetric over long runs
     used = accept | reinit
     rejected = state.initialized & valid[k] & ~used
     new = TrackState(

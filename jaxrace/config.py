@@ -1,0 +1,331 @@
+"""Typed, validated trainer configuration (frozen dataclass + presets) and sweepable HyperParams.
+
+    cfg = Config.preset("quick").replace(num_envs=32, lr=1e-4)
+    hp = HyperParams.from_config(cfg)          # the scalars a sweep may vmap over
+
+`Config` holds everything static (shapes, counts, flags; changing one recompiles). The tunable
+scalars (learning rate, entropy/clip coefficients, GAE lambda, discount, value coefficient and the
+reward weights) are copied into `HyperParams`, a pytree whose leaves are traced inside
+`train(key, hparams)`, so `jax.vmap` over a batch of HyperParams runs a sweep in one program.
+
+Units: times in s, speeds in m/s, distances in m; rewards are per control step (0.05 s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from typing import Any
+
+from flax import struct
+
+from jaxrace.env import REWARD_TERMS, RewardWeights
+
+__all__ = ["Config", "HyperParams", "PRESETS", "parse_overrides", "SWEEP_KEYS", "ConfigError"]
+
+_ACTIVATIONS = ("relu", "tanh", "elu", "silu")
+_ACTION_DISTS = ("gaussian", "tanh")
+_DEFAULT_REWARDS = RewardWeights()
+
+
+class ConfigError(ValueError):
+    """A bad configuration key or value."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything about one training run. Build with `Config.preset(name)` and `.replace(...)`."""
+
+    # ---------------------------------------------------------------- environment
+    track: tuple[str, ...] = ("default",)  # registry names or map yaml paths (one per track)
+    num_agents: int = 2  # cars per env (1 = single-car racing)
+    max_time: float = 30.0  # s, episode time limit (truncation, bootstrapped)
+    substeps: int = 5  # physics steps of 0.01 s per control step
+    lidar_iterations: int = 24  # ray-marching budget per beam
+    speed_max: float = 3.0  # m/s, the speed action +1 maps to
+    start_gap: tuple[float, float] = (1.0, 10.0)  # m, range of the second car's head start
+    start_swap_prob: float = 0.5  # chance the cars swap start slots (self-play / pool envs)
+    pursuit_swap_prob: float = 0.0  # the same in scripted-opponent envs (0: learner starts behind)
+    # reward weights (see jaxrace.env.RewardWeights); sweepable through HyperParams
+    rew_velocity: float = _DEFAULT_REWARDS.velocity
+    rew_progress: float = _DEFAULT_REWARDS.progress
+    rew_overtake: float = _DEFAULT_REWARDS.overtake
+    rew_raceline: float = _DEFAULT_REWARDS.raceline
+    rew_collision: float = _DEFAULT_REWARDS.collision
+    rew_heading: float = _DEFAULT_REWARDS.heading
+    rew_smooth: float = _DEFAULT_REWARDS.smooth
+    reward_scale: float = 0.1  # rewards are multiplied by this before GAE (keeps values ~O(10))
+
+    # ---------------------------------------------------------------- opponents
+    # Envs are split (per device) into [scripted | pool | self-play]; car 0 always learns, the
+    # other cars learn only in self-play envs.
+    pursuit_frac: float = 0.0  # fraction of envs whose other cars drive pure pursuit
+    pool_frac: float = 0.0  # fraction of envs whose other cars replay a past policy snapshot
+    pool_size: int = 4  # snapshots kept in the ring buffer
+    pool_every: int = 10  # updates between snapshots
+    opp_speed: tuple[float, float] = (1.5, 1.5)  # m/s, scripted speed range, drawn per episode
+    opp_lookahead: float = 1.5  # m, pure-pursuit lookahead along the raceline
+
+    # ---------------------------------------------------------------- PPO
+    num_envs: int = 64
+    num_steps: int = 32  # rollout horizon (control steps per env per update)
+    num_updates: int = 100
+    update_epochs: int = 4
+    num_minibatches: int = 4
+    lr: float = 3e-4
+    anneal_lr: bool = True  # linear decay to 0 over num_updates
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_clip: float = 1.0  # clip of the value change (scaled-return units); 0 disables
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    norm_obs: bool = True  # running mean/var normalisation (stats in the train state)
+    obs_clip: float = 10.0  # clip of the normalised observation
+    norm_adv: bool = True  # per-minibatch advantage normalisation
+
+    # ---------------------------------------------------------------- network
+    hidden: tuple[int, ...] = (256, 256)  # actor and critic hidden sizes (the paper's 256-256)
+    activation: str = "relu"
+    action_dist: str = "gaussian"  # "gaussian" (bounded mean, env clips) | "tanh" (squashed)
+    init_log_std: float = -0.5
+
+    # ---------------------------------------------------------------- run
+    seed: int = 0
+    chunk_updates: int = 10  # updates per jitted host call (progress / checkpoint interval)
+    num_devices: int = 1  # data-parallel devices (env batch split over a Mesh)
+
+    # ------------------------------------------------------------------------------------------
+    def __post_init__(self):
+        if isinstance(self.track, str):
+            object.__setattr__(self, "track", (self.track,))
+        for name in ("start_gap", "opp_speed", "hidden", "track"):
+            v = getattr(self, name)
+            if isinstance(v, list):
+                object.__setattr__(self, name, tuple(v))
+        self._validate()
+
+    def _validate(self):
+        def err(msg):
+            raise ConfigError(f"Config.{msg}")
+
+        ints_pos = ("num_agents", "substeps", "lidar_iterations", "num_envs", "num_steps",
+                    "num_updates", "update_epochs", "num_minibatches", "pool_size", "pool_every",
+                    "chunk_updates", "num_devices")
+        for k in ints_pos:
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                err(f"{k} must be an integer >= 1, got {v!r}")
+        pos = ("max_time", "speed_max", "lr", "adam_eps", "max_grad_norm", "clip_eps",
+               "reward_scale", "obs_clip", "opp_lookahead")
+        for k in pos:
+            v = getattr(self, k)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
+                err(f"{k} must be a number > 0, got {v!r}")
+        nonneg = ("vf_clip", "vf_coef", "ent_coef")
+        for k in nonneg:
+            v = getattr(self, k)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
+                err(f"{k} must be a number >= 0, got {v!r}")
+        for k in ("start_swap_prob", "pursuit_swap_prob", "pursuit_frac", "pool_frac",
+                  "gae_lambda"):
+            v = getattr(self, k)
+            if not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                err(f"{k} must be in [0, 1], got {v!r}")
+        if not 0.0 < self.gamma <= 1.0:
+            err(f"gamma must be in (0, 1], got {self.gamma!r}")
+        for k in REWARD_TERMS:
+            v = getattr(self, f"rew_{k}")
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                err(f"rew_{k} must be a number, got {v!r}")
+        if self.pursuit_frac + self.pool_frac > 1.0 + 1e-9:
+            err(f"pursuit_frac + pool_frac must be <= 1, got {self.pursuit_frac} + "
+                f"{self.pool_frac}")
+        if self.num_agents < 2 and (self.pursuit_frac > 0 or self.pool_frac > 0):
+            err("pursuit_frac / pool_frac need num_agents >= 2 (an opponent to drive)")
+        for k in ("start_gap", "opp_speed"):
+            v = getattr(self, k)
+            if len(v) != 2 or not 0.0 <= v[0] <= v[1]:
+                err(f"{k} must be a pair (lo, hi) with 0 <= lo <= hi, got {v!r}")
+        if self.opp_speed[1] > self.speed_max:
+            err(f"opp_speed {self.opp_speed} exceeds speed_max {self.speed_max}")
+        if not self.track or not all(isinstance(t, str) and t for t in self.track):
+            err(f"track must be a non-empty tuple of names/paths, got {self.track!r}")
+        if not self.hidden or not all(isinstance(h, int) and h >= 1 for h in self.hidden):
+            err(f"hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
+        if self.activation not in _ACTIVATIONS:
+            err(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
+        if self.action_dist not in _ACTION_DISTS:
+            err(f"action_dist must be one of {_ACTION_DISTS}, got {self.action_dist!r}")
+        if not -5.0 <= self.init_log_std <= 2.0:
+            err(f"init_log_std must be in [-5, 2], got {self.init_log_std!r}")
+        if self.num_envs % self.num_devices:
+            err(f"num_envs ({self.num_envs}) must be divisible by num_devices "
+                f"({self.num_devices})")
+        rows = self.num_steps * self.num_envs // self.num_devices
+        if rows < self.num_minibatches:
+            err(f"num_minibatches ({self.num_minibatches}) exceeds the rows per device "
+                f"({rows})")
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    def replace(self, **overrides) -> Config:
+        """A copy with fields replaced; unknown keys or bad values raise ConfigError."""
+        names = set(self.field_names())
+        bad = [k for k in overrides if k not in names]
+        if bad:
+            hints = []
+            for k in bad:
+                close = difflib.get_close_matches(k, names, n=3)
+                hints.append(f"{k!r}" + (f" (did you mean {', '.join(close)}?)" if close else ""))
+            raise ConfigError(f"unknown Config key(s): {'; '.join(hints)}")
+        return dataclasses.replace(self, **overrides)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> Config:
+        """One of PRESETS ("quick", "cpu", "gpu", "test"), optionally with overrides."""
+        if name not in PRESETS:
+            raise ConfigError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+        return cls().replace(**PRESETS[name]).replace(**overrides)
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Config:
+        return cls().replace(**d)
+
+    # derived sizes ------------------------------------------------------------------------------
+    @property
+    def envs_per_device(self) -> int:
+        return self.num_envs // self.num_devices
+
+    def env_split(self) -> tuple[int, int, int]:
+        """(scripted, pool, self-play) env counts per device."""
+        n = self.envs_per_device
+        n_pp = int(round(self.pursuit_frac * n))
+        n_pool = min(int(round(self.pool_frac * n)), n - n_pp)
+        return n_pp, n_pool, n - n_pp - n_pool
+
+    @property
+    def learner_rows(self) -> int:
+        """Learning car-rows per env step and device: car 0 of every env + others in self-play."""
+        _, _, n_self = self.env_split()
+        return self.envs_per_device + n_self * (self.num_agents - 1)
+
+    @property
+    def agent_steps_per_update(self) -> int:
+        """Car-steps simulated per update over all devices (all cars, learning or not)."""
+        return self.num_envs * self.num_steps * self.num_agents
+
+
+# Presets: "quick" shows learning within minutes on a 2-core laptop; "cpu" targets overtaking a
+# 1.5 m/s pure-pursuit car on a 2-core CPU in ~20 min; "gpu" uses thousands of envs.
+PRESETS: dict[str, dict[str, Any]] = {
+    "test": dict(num_envs=8, num_steps=16, num_updates=4, num_minibatches=2, update_epochs=2,
+                 hidden=(32, 32), chunk_updates=2, max_time=5.0),
+    "quick": dict(num_envs=64, num_steps=32, num_updates=60, num_minibatches=4, update_epochs=4,
+                  max_time=15.0, lr=5e-4, chunk_updates=5, pursuit_frac=0.5,
+                  opp_speed=(1.0, 2.0)),
+    "cpu": dict(num_envs=256, num_steps=32, num_updates=1200, num_minibatches=4,
+                update_epochs=4, max_time=20.0, lr=3e-4, ent_coef=0.0, chunk_updates=10,
+                pursuit_frac=0.75, opp_speed=(1.0, 2.0), start_gap=(1.0, 10.0),
+                rew_overtake=0.3),
+    "gpu": dict(num_envs=4096, num_steps=32, num_updates=2000, num_minibatches=8,
+                update_epochs=4, max_time=30.0, lr=3e-4, chunk_updates=20, pursuit_frac=0.5,
+                pool_frac=0.25, opp_speed=(1.0, 2.5)),
+}
+
+
+# ---------------------------------------------------------------------------------- hparams
+
+
+@struct.dataclass
+class HyperParams:
+    """Sweepable scalars, traced inside train(key, hparams): give leaves a batch axis to vmap."""
+
+    lr: Any
+    ent_coef: Any
+    clip_eps: Any
+    vf_coef: Any
+    gae_lambda: Any
+    gamma: Any
+    rewards: RewardWeights
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> HyperParams:
+        import jax.numpy as jnp
+
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(lr=f(cfg.lr), ent_coef=f(cfg.ent_coef), clip_eps=f(cfg.clip_eps),
+                   vf_coef=f(cfg.vf_coef), gae_lambda=f(cfg.gae_lambda), gamma=f(cfg.gamma),
+                   rewards=RewardWeights(**{k: f(getattr(cfg, f"rew_{k}")) for k in REWARD_TERMS}))
+
+
+# sweep-grid names -> Config fields (every field here is also a HyperParams leaf)
+SWEEP_KEYS: dict[str, str] = {
+    "lr": "lr", "ent": "ent_coef", "ent_coef": "ent_coef", "clip": "clip_eps",
+    "clip_eps": "clip_eps", "vf": "vf_coef", "vf_coef": "vf_coef", "lambda": "gae_lambda",
+    "gae_lambda": "gae_lambda", "gamma": "gamma",
+    **{f"rew_{k}": f"rew_{k}" for k in REWARD_TERMS},
+    **{f"rew.{k}": f"rew_{k}" for k in REWARD_TERMS},
+}
+
+
+# ---------------------------------------------------------------------------------- parsing
+
+
+def _field_type(name: str):
+    hints = typing.get_type_hints(Config)
+    return hints[name]
+
+
+def _parse_scalar(tp, text: str, key: str):
+    text = text.strip()
+    try:
+        if tp is bool:
+            low = text.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if tp is int:
+            return int(text)
+        if tp is float:
+            return float(text)
+        return text
+    except ValueError:
+        raise ConfigError(f"bad value for {key}: {text!r} is not a {tp.__name__}") from None
+
+
+def parse_value(key: str, text: str):
+    """Parse the string form of Config field `key` (tuples are comma-separated)."""
+    if key not in Config.field_names():
+        close = difflib.get_close_matches(key, Config.field_names(), n=3)
+        raise ConfigError(f"unknown Config key {key!r}"
+                          + (f" (did you mean {', '.join(close)}?)" if close else ""))
+    tp = _field_type(key)
+    if typing.get_origin(tp) is tuple:
+        elem = typing.get_args(tp)[0]
+        parts = [p for p in text.split(",") if p.strip()]
+        return tuple(_parse_scalar(elem, p, key) for p in parts)
+    return _parse_scalar(tp, text, key)
+
+
+def parse_overrides(items) -> dict:
+    """["key=value", ...] -> {key: typed value}; raises ConfigError on a bad item."""
+    out = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key=value")
+        k, v = item.split("=", 1)
+        out[k.strip()] = parse_value(k.strip(), v)
+    return out

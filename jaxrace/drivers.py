@@ -1,0 +1,110 @@
+"""Scripted drivers, jittable and vmappable: pure pursuit on the raceline, follow-the-gap on LiDAR.
+
+Both return normalised actions (..., 2) in [-1, 1] as RaceEnv.step expects them
+([steer / steer_max, speed mapped from [speed_min, speed_max]]).
+
+    act = pure_pursuit(state, params, lookahead=1.5, speed=1.5)     # (A, 2), one env
+    act = jax.vmap(pure_pursuit, (0, None, None, 0))(states, params, 1.5, speeds)  # batched
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxrace import obs_layout as OL
+from jaxrace.env import EnvParams, EnvState
+from jaxrace.observation import line_points_at
+
+__all__ = ["pure_pursuit", "pure_pursuit_steer", "follow_the_gap", "speed_to_action"]
+
+
+def speed_to_action(speed, params: EnvParams):
+    """Target speed (m/s) -> the normalised speed action in [-1, 1]."""
+    span = params.speed_max - params.speed_min
+    return jnp.clip(2.0 * (speed - params.speed_min) / span - 1.0, -1.0, 1.0)
+
+
+def pure_pursuit_steer(pose, target_xy, wheelbase):
+    """Steering angle (rad) of pure pursuit from pose [x, y, yaw] (..., 3) to target (..., 2).
+
+    Curvature of the arc through the target, kappa = 2 y_local / d^2, and delta = atan(l kappa).
+    """
+    dx = target_xy[..., 0] - pose[..., 0]
+    dy = target_xy[..., 1] - pose[..., 1]
+    c, s = jnp.cos(pose[..., 2]), jnp.sin(pose[..., 2])
+    x_l = c * dx + s * dy
+    y_l = -s * dx + c * dy
+    d2 = jnp.maximum(x_l * x_l + y_l * y_l, 1e-6)
+    return jnp.arctan(wheelbase * 2.0 * y_l / d2)
+
+
+def pure_pursuit(state: EnvState, params: EnvParams, lookahead=1.5, speed=1.5, offset=0.0):
+    """Pure pursuit of the raceline for every car of one env: actions (A, 2) in [-1, 1].
+
+    lookahead: m along the raceline ahead of each car's projection (state.s).
+    speed: m/s target (scalar or (A,)). offset: m lateral shift of the followed line (left +).
+    Needs only state.cars.pose, state.s, state.track_id, state.vehicle and params.tracks.
+    """
+    ts = params.tracks
+    line = ts.line_xy[state.track_id]
+    length = ts.length[state.track_id]
+    pose = state.cars.pose  # (A, 3)
+    s_t = state.s + lookahead
+    target = line_points_at(jnp, line, length, s_t)
+    ahead = line_points_at(jnp, line, length, s_t + 0.1)
+    tangent = ahead - target
+    tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=-1, keepdims=True), 1e-6)
+    normal = jnp.stack([-tangent[..., 1], tangent[..., 0]], -1)
+    target = target + jnp.asarray(offset)[..., None] * normal
+    wheelbase = state.vehicle.lf + state.vehicle.lr  # (A,)
+    steer = pure_pursuit_steer(pose, target, wheelbase)
+    steer_a = jnp.clip(steer / params.steer_max, -1.0, 1.0)
+    speed_a = jnp.broadcast_to(speed_to_action(jnp.asarray(speed, jnp.float32), params),
+                               steer_a.shape)
+    return jnp.stack([steer_a, speed_a], -1)
+
+
+def follow_the_gap(obs, params: EnvParams, speed_max=2.0, speed_min=0.5, bubble=0.5,
+                   smooth=5, min_gap=1.5):
+    """Follow-the-gap on the observation's 108 LiDAR beams: actions (..., 2) in [-1, 1].
+
+    obs: (..., 162) raw observations (scan slots are range / 30). The nearest return is
+    surrounded by a "bubble" (m, radius) of zeroed beams; the beam at the middle of the widest
+    run of beams longer than `min_gap` (m) -- or, if there is none, the longest smoothed beam --
+    is steered at; speed (m/s) falls from speed_max to speed_min as the free range ahead shrinks.
+    """
+    r = obs[..., OL.SCAN[0]:OL.SCAN[1]] * OL.RANGE_CLIP  # (..., 108) m
+    nb = r.shape[-1]
+    ang = (jnp.arange(nb) * OL.BEAM_STRIDE - (OL.NUM_BEAMS_FULL - 1) / 2) * (
+        OL.FOV / (OL.NUM_BEAMS_FULL - 1))
+    # moving-average smoothing (edge-padded)
+    k = max(int(smooth), 1)
+    pad = jnp.concatenate([jnp.repeat(r[..., :1], k // 2, -1), r,
+                           jnp.repeat(r[..., -1:], k - 1 - k // 2, -1)], -1)
+    rs = sum(pad[..., i:i + nb] for i in range(k)) / k
+    i_min = jnp.argmin(r, axis=-1)
+    r_min = jnp.take_along_axis(r, i_min[..., None], -1)
+    half = jnp.arctan2(bubble, jnp.maximum(r_min, 1e-3))  # (..., 1) rad
+    in_bubble = jnp.abs(ang - jnp.take(ang, i_min)[..., None]) <= half
+    rs = jnp.where(in_bubble, 0.0, rs)
+    free = rs > min_gap
+    # length of the run of free beams ending at each index (forward and backward scans)
+    def run(carry, f):
+        carry = jnp.where(f, carry + 1, 0)
+        return carry, carry
+    freeT = jnp.moveaxis(free, -1, 0)
+    zeros = jnp.zeros(freeT.shape[1:], jnp.int32)
+    _, fwd = jax.lax.scan(run, zeros, freeT)
+    _, bwd = jax.lax.scan(run, zeros, freeT[::-1])
+    width = jnp.moveaxis(fwd + bwd[::-1] - 1, 0, -1)  # run length through each free beam
+    centre_score = width * 1000 + jnp.moveaxis(jnp.minimum(fwd, bwd[::-1]), 0, -1)
+    any_free = free.any(-1)
+    best = jnp.where(any_free, jnp.argmax(jnp.where(free, centre_score, -1), -1),
+                     jnp.argmax(rs, -1))
+    target_ang = jnp.take(ang, best)
+    steer_a = jnp.clip(target_ang / params.steer_max, -1.0, 1.0)
+    ahead = r[..., nb // 2 - 2: nb // 2 + 3].min(-1)
+    v = speed_min + (speed_max - speed_min) * jnp.clip(ahead / 5.0, 0.0, 1.0) * (
+        1.0 - 0.5 * jnp.abs(steer_a))
+    return jnp.stack([steer_a, speed_to_action(v, params)], -1)

@@ -1,0 +1,258 @@
+"""Simulated camera opponent detector (numpy): pinhole projection of the opponent's 3-D box
+into a RealSense D435 colour image, a noisy YOLO-like bounding box, the box-height range model
+``d = a / (h + b) + c``, bearing from the box centre and a depth reading at the box centre.
+
+Frames: base frame x forward, y left, z up [m]; the camera sits at ``mount = (x, y, z, yaw)``
+looking along its own x axis (no pitch/roll). Pixel coordinates: u to the right, v down, origin
+at the top-left corner; the principal point is the image centre. Opponent pose
+``(x, y, yaw)`` [m, m, rad] in the base frame; its box spans ``z in [0, car_height]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+__all__ = [
+    "CameraDetection",
+    "CameraParams",
+    "bbox_height",
+    "bearing_from_bbox",
+    "box_corners",
+    "default_range_model",
+    "depth_along_ray",
+    "fit_range_model",
+    "focal_lengths",
+    "project",
+    "range_from_height",
+    "simulate_detection",
+    "to_event",
+    "true_bbox",
+]
+
+
+@dataclass(frozen=True)
+class CameraParams:
+    """Camera and detector model. Lengths m, angles deg (FOV) / rad (mount yaw), pixels px."""
+
+    width: int = 640
+    height: int = 480
+    hfov_deg: float = 69.4
+    vfov_deg: float = 42.5
+    mount: tuple = (0.0, 0.0, 0.1, 0.0)  # camera (x, y, z, yaw) in the base frame
+    car_length: float = 0.58
+    car_width: float = 0.31
+    car_height: float = 0.2
+    pixel_sigma: float = 2.0             # std of each box edge [px]
+    miss_prob: float = 0.05              # probability that a visible car is not detected
+    false_positive_rate: float = 0.02    # probability of a spurious box when none is detected
+    depth_dropout: float = 0.1           # probability of no depth (the YOLO range is repeated)
+    depth_sigma0: float = 0.005          # depth noise std = sigma0 + sigma_r2 d^2 [m]
+    depth_sigma_r2: float = 0.004        # [1/m]
+    min_box_px: float = 4.0              # smaller (clipped) boxes are not detected [px]
+
+    def __post_init__(self):
+        for name in ("miss_prob", "false_positive_rate", "depth_dropout"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"CameraParams.{name} must be a probability in [0, 1], got {v}")
+        if not (0 < self.hfov_deg < 180 and 0 < self.vfov_deg < 180):
+            raise ValueError("CameraParams FOVs must be in (0, 180) degrees")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError("CameraParams image size must be positive")
+        if len(self.mount) != 4:
+            raise ValueError(f"CameraParams.mount must be (x, y, z, yaw), got {self.mount!r}")
+
+
+@dataclass(frozen=True)
+class CameraDetection:
+    """One detected box ``bbox = (u0, v0, u1, v1)`` [px] with the derived YOLO range
+    ``r_yolo`` [m], ``bearing`` [rad, camera frame, left positive] and ``depth`` [m] (equal to
+    ``r_yolo`` when the depth reading dropped out, as in the real logs)."""
+
+    bbox: tuple
+    r_yolo: float
+    bearing: float
+    depth: float
+    false_positive: bool = False
+
+
+def focal_lengths(p: CameraParams) -> tuple:
+    """Focal lengths ``(fx, fy)`` [px] from the image size and FOVs."""
+    return (p.width / 2 / math.tan(math.radians(p.hfov_deg) / 2),
+            p.height / 2 / math.tan(math.radians(p.vfov_deg) / 2))
+
+
+def box_corners(pose, p: CameraParams) -> np.ndarray:
+    """The opponent box's 8 corners (8, 3) in the base frame."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = []
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            lx, ly = sx * p.car_length / 2, sy * p.car_width / 2
+            for z in (0.0, p.car_height):
+                out.append((x + c * lx - s * ly, y + s * lx + c * ly, z))
+    return np.array(out)
+
+
+def _to_camera(P, p: CameraParams) -> np.ndarray:
+    mx, my, mz, myaw = p.mount
+    c, s = math.cos(myaw), math.sin(myaw)
+    d = np.asarray(P, float) - [mx, my, mz]
+    return np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]]
+
+
+def project(P, p: CameraParams):
+    """Pixel coordinates ``(u, v)`` of base-frame points (N, 3) and their forward depth x_c."""
+    q = _to_camera(P, p)
+    fx, fy = focal_lengths(p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = p.width / 2 - fx * q[:, 1] / q[:, 0]
+        v = p.height / 2 - fy * q[:, 2] / q[:, 0]
+    return u, v, q[:, 0]
+
+
+def true_bbox(pose, p: CameraParams):
+    """Noise-free box ``(u0, v0, u1, v1)`` [px] of the opponent clipped to the image, or None
+    when it is (partly) behind the camera, outside the image or smaller than ``min_box_px``."""
+    u, v, xc = project(box_corners(pose, p), p)
+    if np.any(xc <= 0.05):
+        return None
+    u0, u1 = max(u.min(), 0.0), min(u.max(), float(p.width))
+    v0, v1 = max(v.min(), 0.0), min(v.max(), float(p.height))
+    if u1 - u0 < p.min_box_px or v1 - v0 < p.min_box_px:
+        return None
+    return (float(u0), float(v0), float(u1), float(v1))
+
+
+def bbox_height(bbox) -> float:
+    """Box height [px]."""
+    return float(bbox[3] - bbox[1])
+
+
+def bearing_from_bbox(bbox, p: CameraParams) -> float:
+    """Bearing [rad] of the box centre in the camera frame (pinhole, left positive)."""
+    fx, _ = focal_lengths(p)
+    uc = 0.5 * (bbox[0] + bbox[2])
+    return math.atan((p.width / 2 - uc) / fx)
+
+
+def range_from_height(h, abc):
+    """Distance [m] from box height ``h`` [px]: ``a / (h + b) + c``."""
+    a, b, c = abc
+    return a / (np.asarray(h, float) + b) + c
+
+
+def fit_range_model(heights, distances, p0=None) -> tuple:
+    """Least-squares ``(a, b, c)`` of ``d = a / (h + b) + c`` from (box height [px], true
+    distance [m]) samples (scipy). Needs at least 3 samples with positive heights."""
+    from scipy.optimize import least_squares
+
+    h = np.asarray(heights, float).ravel()
+    d = np.asarray(distances, float).ravel()
+    if h.shape != d.shape:
+        raise ValueError(f"heights and distances differ in length ({h.size} vs {d.size})")
+    ok = np.isfinite(h) & np.isfinite(d) & (h > 0)
+    if ok.sum() < 3:
+        raise ValueError(f"fit_range_model needs >= 3 valid (height, distance) samples, "
+                         f"got {int(ok.sum())}")
+    h, d = h[ok], d[ok]
+    x0 = np.array([np.median(h * d), 0.0, 0.0]) if p0 is None else np.asarray(p0, float)
+
+    def res(q):
+        return q[0] / (h + q[1]) + q[2] - d
+
+    r = least_squares(res, x0, bounds=([0.0, -0.9 * h.min(), -5.0], [np.inf, 1e3, 5.0]))
+    return tuple(float(v) for v in r.x)
+
+
+@lru_cache(maxsize=8)
+def default_range_model(p: CameraParams = CameraParams()) -> tuple:
+    """``(a, b, c)`` fitted to noise-free boxes of a car 0.5-4 m straight ahead (the
+    calibration a real detector would get from measured samples)."""
+    d = np.linspace(0.5, 4.0, 36)
+    hs, ds = [], []
+    for yaw in (0.0, 0.8, 1.57):
+        for x in d:
+            b = true_bbox((x, 0.0, yaw), p)
+            if b is not None:
+                hs.append(bbox_height(b))
+                ds.append(x)
+    return fit_range_model(hs, ds)
+
+
+def depth_along_ray(pose, bearing: float, p: CameraParams) -> float:
+    """Distance [m] from the camera along the ground-plane ray at ``bearing`` (camera frame)
+    to the opponent footprint's near face; NaN if the ray misses the car."""
+    mx, my, _, myaw = p.mount
+    a = myaw + bearing
+    d = np.array([math.cos(a), math.sin(a)])
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    o = np.array([mx - x, my - y])
+    ol = np.array([c * o[0] + s * o[1], -s * o[0] + c * o[1]])  # ray in the car frame
+    dl = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    half = np.array([p.car_length / 2, p.car_width / 2])
+    tmin, tmax = -math.inf, math.inf
+    for k in range(2):  # slab intersection
+        if abs(dl[k]) < 1e-12:
+            if abs(ol[k]) > half[k]:
+                return math.nan
+            continue
+        t1, t2 = (-half[k] - ol[k]) / dl[k], (half[k] - ol[k]) / dl[k]
+        tmin, tmax = max(tmin, min(t1, t2)), min(tmax, max(t1, t2))
+    if tmax < max(tmin, 0.0):
+        return math.nan
+    return float(tmin if tmin > 0 else tmax)
+
+
+def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None):
+    """One camera frame: the detection of the opponent at ``pose`` or None.
+
+    The visible opponent is detected with probability ``1 - miss_prob``: its true box with
+    ``pixel_sigma`` noise on each edge, ``r_yolo`` from the height model ``abc`` (default
+    :func:`default_range_model`), bearing from the box centre, depth along the bearing ray to
+    the near face plus noise, replaced by ``r_yolo`` with probability ``depth_dropout``. With no
+    detection, a false positive (random box) is returned with probability
+    ``false_positive_rate`` (flagged ``false_positive``).
+    """
+    abc = default_range_model(p) if abc is None else abc
+    box = true_bbox(pose, p)
+    if box is not None and rng.random() >= p.miss_prob:
+        nb = np.asarray(box) + p.pixel_sigma * rng.standard_normal(4)
+        nb[2] = max(nb[2], nb[0] + 1.0)
+        nb[3] = max(nb[3], nb[1] + 1.0)
+        nb = tuple(float(v) for v in nb)
+        fp = False
+    elif rng.random() < p.false_positive_rate:
+        h = rng.uniform(10.0, 0.5 * p.height)
+        w = rng.uniform(10.0, 0.5 * p.width)
+        u0 = rng.uniform(0.0, p.width - w)
+        v0 = rng.uniform(0.0, p.height - h)
+        nb, fp = (u0, v0, u0 + w, v0 + h), True
+    else:
+        return None
+    r_yolo = float(range_from_height(bbox_height(nb), abc))
+    bearing = bearing_from_bbox(nb, p)
+    depth = math.nan if fp else depth_along_ray(pose, bearing, p)
+    if math.isfinite(depth):
+        depth += (p.depth_sigma0 + p.depth_sigma_r2 * depth ** 2) * rng.standard_normal()
+    if not math.isfinite(depth) or rng.random() < p.depth_dropout:
+        depth = r_yolo
+    return CameraDetection(nb, r_yolo, bearing, float(depth), fp)
+
+
+def to_event(det: CameraDetection | None, t: float, s=None):
+    """Tracker event (see ``logs.camera_event``) for a detection at time ``t`` [s]; a missed
+    detection (None) gives an event with no valid candidate."""
+    from . import logs
+    from .settings import REAL_CAR
+
+    s = REAL_CAR if s is None else s
+    if det is None:
+        return logs.camera_event(t, math.nan, math.nan, math.nan, s)
+    return logs.camera_event(t, det.r_yolo, det.bearing, det.depth, s)

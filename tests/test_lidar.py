@@ -1,0 +1,91 @@
+"""LiDAR: f1tenth_gym parity on the shared fixtures, analytic box hits, invariants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+import jax
+import jax.numpy as jnp
+
+from conftest import shared_path
+from jaxrace import lidar
+from jaxrace.maps import OccupancyMap, distance_field
+from jaxrace.track import TrackData, stack_tracks
+
+FIXTURES = ["scan_Spielberg_map", "scan_berlin", "scan_columbia", "scan_skirk"]
+
+
+@pytest.mark.parametrize("name", FIXTURES)
+def test_scan_parity_with_f1tenth_gym(name):
+    fx = np.load(shared_path("reference", "fixtures", f"{name}.npz"))
+    root = shared_path()
+    res = yaml.safe_load((root / str(fx["map_yaml"])).read_text())["resolution"]
+    r = lidar.scan_poses(root / str(fx["map_yaml"]), fx["poses"], fx["opp_poses"],
+                         int(fx["num_beams"]), float(fx["fov"]), float(fx["max_range"]))
+    err = np.abs(r - fx["ranges"])
+    within1, within2 = (err <= res).mean(), (err <= 2 * res).mean()
+    print(f"{name}: within 1 cell {within1:.4f}, within 2 cells {within2:.4f}")
+    assert within1 >= 0.95 and within2 >= 0.99
+
+
+def _room(size=10.0, res=0.05):
+    """A square room of free space with 1-cell walls, origin at (0, 0)."""
+    n = int(round(size / res))
+    free = np.ones((n, n), bool)
+    free[0, :] = free[-1, :] = free[:, 0] = free[:, -1] = False
+    m = OccupancyMap(free, res, (0.0, 0.0, 0.0))
+    line = np.zeros((8, 7))
+    return stack_tracks([TrackData("room", m, distance_field(m), line, 1.0, np.zeros((4, 4)), line)])
+
+
+def test_room_ranges_and_box():
+    ts = _room()
+    spec = lidar.LidarSpec(num_beams=9, fov=np.pi, max_range=30.0)
+    pose = jnp.array([5.0, 5.0, 0.0])
+    r = np.asarray(lidar.scan(ts, jnp.int32(0), pose, spec))
+    # beams at -90, -67.5, ..., +90 deg from the room centre; walls' inner faces at 0.05 and 9.95
+    ang = lidar.beam_angles(spec)
+    expect = np.minimum(4.95 / np.maximum(np.abs(np.cos(ang)), 1e-9), 4.95 / np.maximum(np.abs(np.sin(ang)), 1e-9))
+    assert np.all(np.abs(r - expect) < 0.1)
+    # a car 2 m ahead: the centre beam hits its rear face at 2 - 0.29
+    other = jnp.array([[7.0, 5.0, 0.0]])
+    r2 = np.asarray(lidar.scan(ts, jnp.int32(0), pose, spec, other))
+    assert r2[4] == pytest.approx(2.0 - 0.29, abs=1e-4)
+    assert np.allclose(np.delete(r2, 4), np.delete(r, 4))
+    # an invalid other car is ignored; noise changes ranges only with a key
+    r3 = lidar.scan(ts, jnp.int32(0), pose, spec, other, jnp.array([False]))
+    assert np.allclose(r3, r)
+    rn = lidar.scan(ts, jnp.int32(0), pose, spec, noise_std=0.01, key=jax.random.PRNGKey(0))
+    assert 0 < np.abs(np.asarray(rn) - r).max() < 0.05
+
+
+def test_box_ranges_inside_and_behind():
+    dirs = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]])
+    r = lidar.box_ranges(jnp.zeros(2), dirs, jnp.array([0.0, 0.0, 0.3]), 0.58, 0.31)
+    assert np.allclose(r, 0.0)  # origin inside the box
+    r = lidar.box_ranges(jnp.zeros(2), dirs, jnp.array([2.0, 0.0, 0.0]), 0.58, 0.31)
+    assert float(r[0]) == pytest.approx(1.71, abs=1e-5) and np.isinf(r[1]) and np.isinf(r[2])
+
+
+def test_stride_and_range_clip():
+    ts = _room(size=40.0, res=0.1)
+    full = lidar.LidarSpec(max_range=10.0)
+    sub = lidar.LidarSpec(max_range=10.0, stride=10)
+    pose = jnp.array([20.0, 20.0, 0.3])
+    rf = np.asarray(lidar.scan(ts, jnp.int32(0), pose, full))
+    rs = np.asarray(lidar.scan(ts, jnp.int32(0), pose, sub))
+    assert sub.beams == 108 and rs.shape == (108,)
+    assert np.allclose(rf[::10], rs)
+    assert rf.max() <= 10.0 and np.allclose(rf, 10.0)  # walls are 20 m away
+
+
+def test_vmapped_batch_over_tracks():
+    a = _room(10.0)
+    spec = lidar.LidarSpec(num_beams=16, fov=2 * np.pi - 0.1)
+    poses = jnp.array([[2.0, 2.0, 0.0], [5.0, 5.0, 1.0], [8.0, 3.0, -2.0]])
+    batched = jax.vmap(lambda p: lidar.scan(a, jnp.int32(0), p, spec))(poses)
+    single = jnp.stack([lidar.scan(a, jnp.int32(0), p, spec) for p in poses])
+    assert np.allclose(batched, single)
+    assert np.all(np.isfinite(batched)) and np.all(batched > 0)

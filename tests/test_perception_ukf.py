@@ -1,0 +1,298 @@
+"""UKF core against filterpy and the reference vectors; tracker gating, recovery, ego motion,
+and numpy / JAX parity (jit + vmap)."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxrace.perception import logs as L
+from jaxrace.perception import ukf as U
+from jaxrace.perception.settings import REAL_CAR, PoseSettings
+
+
+def _x64():
+    import jax
+
+    return jax.enable_x64(True) if callable(getattr(jax, "enable_x64", None)) else \
+        __import__("jax.experimental", fromlist=["enable_x64"]).enable_x64()
+
+
+def _rb(sig, xp=np):
+    return xp.stack([xp.sqrt(sig[..., 0] ** 2 + sig[..., 1] ** 2),
+                     xp.arctan2(sig[..., 1], sig[..., 0])], axis=-1)
+
+
+# ----------------------------------------------------------------------------- reference (c1)
+@pytest.mark.parametrize("n,a,b,k,wm0,wc0,wi", [
+    (4, 0.1, 2.0, -1.0, -132.3333333, -129.3433333, 16.66666667),
+    (5, 1e-3, 2.0, 0.0, -999999.0, -999996.0, 100000.0),
+    (5, 0.5, 2.0, 0.0, -3.0, -0.25, 0.4),
+    (2, 1.0, 2.0, 1.0, 1 / 3, 7 / 3, 1 / 6),
+])
+def test_weights_reference(n, a, b, k, wm0, wc0, wi):
+    Wm, Wc = U.merwe_weights(n, a, b, k)
+    assert Wm[0] == pytest.approx(wm0, rel=1e-6)
+    assert Wc[0] == pytest.approx(wc0, rel=1e-6)
+    assert np.allclose(Wm[1:], wi, rtol=1e-6) and np.allclose(Wc[1:], wi, rtol=1e-6)
+    assert Wm.sum() == pytest.approx(1.0)
+    assert Wc.sum() == pytest.approx(2.0 - a * a + b)
+
+
+def test_sigma_points_reference():
+    s = U.sigma_points(np.array([1.0, 2.0]), np.array([[2.0, 0.5], [0.5, 1.0]]), 1.0, 2.0, 1.0)
+    ref = [[1, 2], [3.44948974, 2.61237244], [1, 3.62018517], [-1.44948974, 1.38762756],
+           [1, 0.37981483]]
+    assert np.allclose(s, ref, atol=1e-8)
+
+
+def test_one_step_reference():
+    """The (c1) step. Its update vectors use the propagated sigma points (not redrawn)."""
+    x0, P0 = np.array([2.0, 1.0, 1.0, 0.5]), np.diag([0.1, 0.1, 0.5, 0.5])
+    pts = (0.1, 2.0, -1.0)
+    x, P, chi = U.ukf_predict(x0, P0, lambda c: U.cv_transition(c, 0.1), 0.01 * np.eye(4), *pts,
+                              return_sigmas=True)
+    assert np.allclose(x, [2.1, 1.05, 1.0, 0.5], atol=1e-12)
+    assert np.allclose(np.diag(P), [0.115, 0.115, 0.51, 0.51], atol=1e-12)
+    assert P[0, 2] == pytest.approx(0.05) and P[1, 3] == pytest.approx(0.05)
+    R = np.diag([0.05 ** 2, 0.02 ** 2])
+    xu, Pu, info = U.ukf_update(x, P, np.array([2.35, 0.49]), _rb, R, *pts,
+                                angle_mask=np.array([False, True]), sigmas=chi)
+    assert np.allclose(xu, [2.05540306, 1.0954226, 0.97876761, 0.52162984], atol=1e-8)
+    assert np.allclose(np.diag(Pu), [1.31527062e-2, 1.24152686e-2, 4.86906927e-1,
+                                     4.86735114e-1], rtol=1e-7)
+    assert np.allclose(info.S, [[1.08486972e-1, -1.28002807e-5],
+                                [-1.28002807e-5, 1.94526336e-2]], rtol=1e-7)
+    assert np.allclose(info.K[0], [0.86551236, -1.02796075], rtol=1e-7)
+
+
+# ----------------------------------------------------------------------------- filterpy
+def _filterpy_run(steps, pts, x0, P0, Q, R):
+    fp = pytest.importorskip("filterpy.kalman")
+    sp = fp.MerweScaledSigmaPoints(4, *pts)
+    f = fp.UnscentedKalmanFilter(4, 2, 0.1, lambda s: _rb(s), lambda s, dt: U.cv_transition(s, dt),
+                                 sp)
+    f.x, f.P, f.Q, f.R = x0.copy(), P0.copy(), Q, R
+    out = []
+    for dt, z in steps:
+        f.predict(dt=dt)
+        f.update(z)
+        out.append((f.x.copy(), f.P.copy()))
+    return out
+
+
+def _ours(steps, pts, x0, P0, Q, R, xp):
+    x, P = xp.asarray(x0), xp.asarray(P0)
+    out = []
+    for dt, z in steps:
+        x, P = U.ukf_predict(x, P, lambda c, dt=dt: U.cv_transition(c, dt, 0.0, xp),
+                             xp.asarray(Q), *pts, xp=xp)
+        x, P, _ = U.ukf_update(x, P, xp.asarray(z), lambda c: _rb(c, xp), xp.asarray(R), *pts,
+                               angle_mask=xp.asarray([False, True]), xp=xp)
+        out.append((np.asarray(x), np.asarray(P)))
+    return out
+
+
+STEPS = [(0.1, np.array([2.35, 0.49])), (0.25, np.array([2.5, 0.47])),
+         (0.05, np.array([2.52, 0.5])), (0.4, np.array([2.7, 0.43]))]
+
+
+@pytest.mark.parametrize("pts", [(0.1, 2.0, -1.0), (1.0, 2.0, 0.0), (0.5, 2.0, 0.0)])
+def test_matches_filterpy_numpy_and_jax(pts):
+    x0, P0 = np.array([2.0, 1.0, 1.0, 0.5]), np.diag([0.1, 0.1, 0.5, 0.5])
+    Q, R = 0.01 * np.eye(4), np.diag([0.05 ** 2, 0.02 ** 2])
+    ref = _filterpy_run(STEPS, pts, x0, P0, Q, R)
+    mine = _ours(STEPS, pts, x0, P0, Q, R, np)
+    for (xr, Pr), (xm, Pm) in zip(ref, mine):
+        assert np.abs(xr - xm).max() < 1e-9 and np.abs(Pr - Pm).max() < 1e-9
+    jnp = pytest.importorskip("jax.numpy")
+    with _x64():
+        mj = _ours(STEPS, pts, x0, P0, Q, R, jnp)
+    for (xr, Pr), (xm, Pm) in zip(ref, mj):
+        assert xm.dtype == np.float64
+        assert np.abs(xr - xm).max() < 1e-9 and np.abs(Pr - Pm).max() < 1e-9
+
+
+def test_masked_update_equals_reduced():
+    x, P = np.array([1.5, 0.2, 0.1, 0.0]), np.diag([0.05, 0.04, 0.1, 0.1])
+    R = np.diag([0.01, 0.001, 0.02])
+
+    def h3(c):
+        rb = _rb(c)
+        return np.concatenate([rb, rb[..., :1] - 0.1], axis=-1)
+
+    z = np.array([1.6, 0.15, 1.4])
+    xm, Pm, im = U.ukf_update(x, P, z, h3, R, mask=np.array([True, True, False]),
+                              angle_mask=np.array([False, True, False]))
+    xr, Pr, ir = U.ukf_update(x, P, z[:2], _rb, R[:2, :2], angle_mask=np.array([False, True]))
+    assert np.allclose(xm, xr, atol=1e-12) and np.allclose(Pm, Pr, atol=1e-12)
+    assert im.d2 == pytest.approx(ir.d2) and int(im.dof) == 2
+
+
+def test_bearing_wraps():
+    """A bearing residual across +-pi is wrapped, not 2 pi."""
+    x, P = np.array([-2.0, 0.01, 0.0, 0.0]), np.diag([0.01, 0.01, 0.1, 0.1])
+    z = np.array([2.0, -math.pi + 0.005])
+    xu, _, info = U.ukf_update(x, P, z, _rb, np.diag([0.01, 1e-4]),
+                               angle_mask=np.array([False, True]))
+    assert abs(info.y[1]) < 0.02 and np.hypot(*(xu[:2] - [-2.0, 0.0])) < 0.05
+
+
+# ----------------------------------------------------------------------------- tracker
+def _settings(**kw):
+    base = {"bias_states": False, "lidar_mount": (0.0, 0.0, 0.0),
+            "camera_mount": (0.0, 0.0, 0.0), "yolo_bias": 0.0, "depth_offset": 0.0,
+            "q_acc": 1e-3, "q_pos": 1e-4}
+    base.update(kw)
+    return REAL_CAR.replace(**base)
+
+
+def test_gating_picks_best_and_rejects():
+    zp = np.array([1.0, 0.5, 0.0])
+    S = np.diag([0.01, 0.01, 1.0])
+    Z = np.array([[3.0, 1.0, 0], [1.05, 0.45, 0], [0.0, -1.0, 0], [1.0, 0.5, 0]])
+    valid = np.array([True, True, True, False])
+    m = np.array([True, True, False])
+    k, d2, ok = U.gate_candidates(zp, S, Z, valid, 9.21, mask=m)
+    assert int(k) == 1 and bool(ok) and d2 == pytest.approx(0.5)
+    k, d2, ok = U.gate_candidates(zp, S, Z[[0, 2]], valid[[0, 2]], 9.21, mask=m)
+    assert not bool(ok)
+
+
+def test_tracker_recovers_after_target_jump():
+    s = _settings(max_rejections=3, lost_timeout=100.0)
+    st = U.init_state(s)
+    for i in range(10):
+        ev = L.lidar_event(0.1 * i, [[2.0, 0.0]])
+        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    assert np.hypot(*(x[:2] - [2.0, 0.0])) < 0.02
+    flags = []
+    for i in range(10, 16):  # the target "teleports": first rejected, then re-initialised
+        ev = L.lidar_event(0.1 * i, [[2.0, 1.5]])
+        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        flags.append((bool(info.accepted), bool(info.reinit)))
+    assert flags[:3] == [(False, False)] * 3
+    assert flags[3] == (False, True)
+    assert all(a for a, _ in flags[4:])
+    assert np.hypot(*(x[:2] - [2.0, 1.5])) < 0.02
+
+
+def test_missed_detections_do_not_count_as_rejections():
+    s = _settings(max_rejections=2, lost_timeout=100.0)
+    st = U.init_state(s)
+    ev = L.lidar_event(0.0, [[2.0, 0.0]])
+    st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    for i in range(1, 6):
+        ev = L.lidar_event(0.1 * i, np.zeros((0, 2)))
+        st, _, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        assert not bool(info.reinit) and int(st.n_reject) == 0
+
+
+def test_camera_range_outlier_dropped_keeps_depth():
+    s = _settings(bias_states=False, depth_offset=0.0, yolo_bias=0.0)
+    st = U.init_state(s)
+    for i in range(8):
+        ev = L.camera_event(0.3 * i, 2.0, 0.1, 1.95, s)
+        st, x, _, _ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    ev = L.camera_event(2.5, 1.5, 0.1, 1.95, s)  # YOLO far off (ratio rule ok), depth fine
+    st, x2, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    assert bool(info.accepted) and bool(info.depth_used)
+    assert abs(np.hypot(*x2[:2]) - np.hypot(*x[:2])) < 0.03
+
+
+def test_ego_motion_compensation():
+    """Opponent parked at world (3, 0); ego drives forward 0.5 m/s and turns; with odometry
+    the relative estimate follows the true relative position."""
+    s = _settings(q_acc=1e-5, q_pos=1e-6)
+    st = U.init_state(s)
+    ego_pose = np.zeros(3)
+    rng = np.random.default_rng(0)
+    prev = ego_pose.copy()
+    for i in range(40):
+        t = 0.1 * i
+        ego_pose = np.array([0.5 * t, 0.02 * t ** 2, 0.1 * t])
+        c, sn = math.cos(ego_pose[2]), math.sin(ego_pose[2])
+        rel = np.array([[c, sn], [-sn, c]]) @ (np.array([3.0, 0.0]) - ego_pose[:2])
+        cp, sp = math.cos(prev[2]), math.sin(prev[2])
+        d = np.array([[cp, sp], [-sp, cp]]) @ (ego_pose[:2] - prev[:2])
+        ego = np.array([d[0], d[1], ego_pose[2] - prev[2]])
+        prev = ego_pose
+        ev = L.lidar_event(t, [rel + 0.01 * rng.standard_normal(2)])
+        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s,
+                                        ego=ego)
+        assert bool(info.accepted) or i == 0
+    assert np.hypot(*(x[:2] - rel)) < 0.02
+    assert np.hypot(*x[2:4]) < 0.05  # no spurious relative velocity beyond ego motion
+
+
+def test_output_times_prediction():
+    s = _settings()
+    ev = [L.lidar_event(0.1 * i, [[2.0 + 0.05 * i, 0.0]]) for i in range(20)]
+    rep = L.run_events(ev, s, output_times=np.arange(0.0, 2.5, 0.1) + 0.05)
+    assert rep.out_x.shape == (25, 4)
+    assert np.isnan(rep.out_x[0]).all() or rep.out_t[0] > 0
+    late = rep.out_t > 1.0
+    assert np.allclose(rep.out_x[late, 0], 2.0 + 0.5 * rep.out_t[late], atol=0.03)
+
+
+@pytest.mark.parametrize("bias_states", [False, True])
+def test_jax_step_matches_numpy_and_vmaps(bias_states):
+    jax = pytest.importorskip("jax")
+    jnp = jax.numpy
+    s = _settings(bias_states=bias_states)
+    rng = np.random.default_rng(2)
+    evs = []
+    for i in range(25):
+        t = 0.2 * i
+        p = np.array([2.0 + 0.1 * t, 0.3 - 0.05 * t])
+        if i % 3 == 0:
+            evs.append(L.lidar_event(t, [p + 0.02 * rng.standard_normal(2), [5.0, 2.0]]))
+        else:
+            r, b = np.hypot(*p), math.atan2(p[1], p[0])
+            depth = r if i % 4 == 0 else r - 0.1
+            evs.append(L.camera_event(t, r + 0.05 * rng.standard_normal(), b, depth, s))
+    ref = []
+    st = U.init_state(s)
+    for e in evs:
+        Z = np.zeros((2, U.NZ)); Z[:len(e.Z)] = e.Z
+        v = np.zeros(2, bool); v[:len(e.valid)] = e.valid
+        st, x, _, _ = U.tracker_step(st, e.t, e.sensor, Z, v, e.mask, s)
+        ref.append(x)
+    with _x64():
+        step = jax.jit(jax.vmap(lambda st, t, sen, Z, v, m: U.tracker_step(
+            st, t, sen, Z, v, m, s, jnp.zeros(3), jnp)))
+        B = 3
+        stj = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape),
+                                     U.init_state(s, jnp))
+        for e, xr in zip(evs, ref):
+            Z = np.zeros((2, U.NZ)); Z[:len(e.Z)] = e.Z
+            v = np.zeros(2, bool); v[:len(e.valid)] = e.valid
+            bc = lambda a: jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a))
+            stj, xj, _, _ = step(stj, bc(e.t), bc(e.sensor), bc(Z), bc(v), bc(e.mask))
+            assert np.abs(np.asarray(xj) - xr[None]).max() < 1e-9
+
+
+def test_ukf_imports_without_jax():
+    code = ("import sys; sys.modules['jax'] = None; sys.modules['jax.numpy'] = None\n"
+            "import jaxrace.perception as P, jaxrace.perception.ukf as U\n"
+            "import numpy as np\n"
+            "s = P.REAL_CAR; st = U.init_state(s)\n"
+            "e = P.lidar_event(0.0, [[1.0, 0.0]])\n"
+            "st, x, _, _ = U.tracker_step(st, e.t, e.sensor, e.Z, e.valid, e.mask, s)\n"
+            "assert abs(x[0] - 1.0) < 0.1\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       check=False)
+    assert r.returncode == 0, r.stderr
+
+
+def test_settings_validation():
+    with pytest.raises(ValueError, match="q_acc"):
+        PoseSettings(q_acc=-1.0)
+    with pytest.raises(ValueError, match="camera_mount"):
+        PoseSettings(camera_mount=(0.0, 0.0))
+    with pytest.raises(ValueError, match="alpha"):
+        U.merwe_weights(4, 0.0, 2.0, 0.0)
