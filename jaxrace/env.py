@@ -50,7 +50,9 @@ class EnvConfig:
     integrator: str = "rk4"
     model: str = "st"
     scan_mode: str = "obs"  # "obs": only the 108 observed beams; "full": all 1080 (info["scan"])
-    lidar_iterations: int = 24  # ray-marching budget (see jaxrace.lidar; 48 for f1tenth parity)
+    lidar_iterations: int = 12  # ray-marching steps for every beam (see jaxrace.lidar)
+    lidar_refine_iterations: int = 36  # more steps for the beams still running after that ...
+    lidar_refine_fraction: float = 0.25  # ... up to this share of the beams
     projection_window: int = 24  # raceline points searched on each side of the last projection
     collision_spacing: float = 0.05  # m between footprint test points
 
@@ -68,7 +70,9 @@ class EnvConfig:
     def lidar_spec(self) -> lidar.LidarSpec:
         stride = OL.BEAM_STRIDE if self.scan_mode == "obs" else 1
         return lidar.LidarSpec(num_beams=OL.NUM_BEAMS_FULL, fov=OL.FOV, max_range=OL.RANGE_CLIP,
-                               stride=stride, iterations=self.lidar_iterations)
+                               stride=stride, iterations=self.lidar_iterations,
+                               refine_iterations=self.lidar_refine_iterations,
+                               refine_fraction=self.lidar_refine_fraction)
 
 
 @struct.dataclass

@@ -1,12 +1,13 @@
 """Batched 2-D LiDAR: sphere tracing over the map's distance field plus analytic car boxes.
 
-Ray marching runs a fixed number of iterations (no data-dependent loop, so lanes under vmap
-never wait for the slowest ray). Plain sphere tracing (step = distance field) converges slowly on
-rays that graze a wall; each iteration here therefore extrapolates the last two distance samples
-to the wall as if it were a plane (step = d * d_prev / (d_prev - d), capped at `max_relax` * d)
-and accepts that longer step only if the two free discs around consecutive samples overlap, i.e.
-no obstacle can hide in between; otherwise it falls back to the plain, always-safe step. Inside
-obstacles (and outside the map) the field is 0, so a ray that has hit stops by itself.
+Ray marching runs a fixed budget of steps (no data-dependent loop, so lanes under vmap never
+wait for the slowest ray): step = distance field at the current point; inside obstacles and
+outside the map the field is 0, so a ray that has hit stops by itself. Most rays stop within
+~10 steps, but rays grazing a wall or running down a corridor need 40+ (the step can never
+exceed the corridor's half-width). So every ray gets `iterations` steps and then the rays still
+running (up to a fixed share, gathered into a static-size buffer) get `refine_iterations` more.
+(Checked over-relaxation, step = w * d with a disc-overlap test, was tried: it ends rays at
+different cells than f1tenth_gym and lowered parity, so it is not used.)
 
 Matches f1tenth_gym's scan: beams evenly over [-fov/2, +fov/2] (increment fov/(n-1)), nearest-cell
 lookups, ranges clipped to max_range, other cars as 0.58 m x 0.31 m boxes intersected exactly.
@@ -33,7 +34,8 @@ class LidarSpec:
 
     num_beams: beams of the full scan over `fov` (rad); `stride` keeps every stride-th beam
     (starting at beam 0), so `stride=10` computes only the 108 beams the observation uses.
-    iterations: fixed ray-marching budget; max_relax: cap on the planar over-relaxation factor.
+    iterations: marching steps for every ray; then refine_iterations more for up to
+    refine_fraction of the beams that have not stopped yet (see `march`).
     angle_table: 0 for exact beam angles; 2000 reproduces f1tenth_gym's sin/cos table.
     """
 
@@ -41,8 +43,9 @@ class LidarSpec:
     fov: float = 4.7
     max_range: float = 30.0
     stride: int = 1
-    iterations: int = 48
-    max_relax: float = 1.0
+    iterations: int = 12
+    refine_iterations: int = 36
+    refine_fraction: float = 0.25
     angle_table: int = 0
 
     def __post_init__(self):
@@ -81,14 +84,16 @@ def march(
     origin: jax.Array,
     dirs: jax.Array,
     max_range: float | jax.Array,
-    iterations: int = 48,
-    max_relax: float = 1.0,
+    iterations: int = 12,
+    refine_iterations: int = 0,
+    refine_rays: int = 0,
 ) -> jax.Array:
     """Range (m) along each unit direction dirs (B, 2) from origin (2,) to the map's obstacles.
 
-    Fixed budget of `iterations` distance-field lookups per ray. max_relax = 1 is plain sphere
-    tracing (f1tenth_gym's scheme); max_relax > 1 enables the checked over-relaxation described
-    in the module docstring.
+    Plain sphere tracing (f1tenth_gym's scheme) with a fixed budget: `iterations` steps for
+    every ray, then `refine_iterations` more for at most `refine_rays` of the rays that have not
+    yet stopped (gathered into a fixed-size buffer, so the shapes stay static). Most rays stop in
+    a handful of steps; the few that graze a wall get the long budget without all rays paying it.
     """
     sdf = ts.sdf.reshape(-1)
     _, hp, wp = ts.sdf.shape
@@ -103,39 +108,26 @@ def march(
     dr = (-dirs[:, 0] * s + dirs[:, 1] * c) * inv_res
     base = track_id * (hp * wp)
 
-    def lookup(t):
+    def lookup(t, dc, dr):
         col = jnp.clip(jnp.floor(pc + t * dc).astype(jnp.int32), 0, wp - 1)
         row = jnp.clip(jnp.floor(pr + t * dr).astype(jnp.int32), 0, hp - 1)
         return sdf.at[base + row * wp + col].get(mode="promise_in_bounds")
 
-    d0 = lookup(jnp.zeros_like(dc))
-    if max_relax <= 1.0:
+    def trace(t, dc, dr, n):
+        return jax.lax.fori_loop(0, n, lambda _, t: t + lookup(t, dc, dr), t)
 
-        def plain(_, t):
-            return t + lookup(t)
-
-        t = jax.lax.fori_loop(0, iterations, plain, d0)
-        return jnp.minimum(t, max_range)
-
-    near = 2.0 / inv_res  # plain steps within two cells of a wall, as f1tenth_gym ends its rays
-
-    def body(_, carry):
-        t_acc, d_acc, t, relax_ok = carry
-        d = lookup(t)
-        step = t - t_acc
-        ok = d_acc + d >= step  # free discs overlap: nothing can hide between the samples
-        shrink = d_acc - d
-        relax = jnp.where(shrink > 1e-6 * step, step / jnp.maximum(shrink, 1e-12), max_relax)
-        relax = jnp.clip(relax, 1.0, jnp.where(relax_ok & (d > near), max_relax, 1.0))
-        # rejected: retry from the accepted sample with the plain, always-safe step, and take
-        # the step after it plainly too (a planar guess from that pair would repeat itself)
-        t_new = jnp.where(ok, t + relax * d, t_acc + d_acc)
-        return (jnp.where(ok, t, t_acc), jnp.where(ok, d, d_acc),
-                jnp.minimum(t_new, max_range + 1.0), ok)
-
-    init = (jnp.zeros_like(dc), d0, d0, jnp.ones_like(dc, bool))
-    t_acc, d_acc, _, _ = jax.lax.fori_loop(0, iterations, body, init)
-    return jnp.minimum(t_acc + d_acc, max_range)
+    t = trace(lookup(jnp.zeros_like(dc), dc, dr), dc, dr, iterations)
+    if refine_iterations > 0 and refine_rays > 0:
+        b = dirs.shape[0]
+        m = min(refine_rays, b)
+        pending = (lookup(t, dc, dr) > 0.0) & (t < max_range)
+        (idx,) = jnp.nonzero(pending, size=m, fill_value=b)
+        sub_dc = dc.at[idx].get(mode="fill", fill_value=0.0)
+        sub_dr = dr.at[idx].get(mode="fill", fill_value=0.0)
+        sub_t = trace(t.at[idx].get(mode="fill", fill_value=0.0), sub_dc, sub_dr,
+                      refine_iterations)
+        t = t.at[idx].set(sub_t, mode="drop")
+    return jnp.minimum(t, max_range)
 
 
 def box_ranges(origin: jax.Array, dirs: jax.Array, box_pose: jax.Array, length: float | jax.Array,
@@ -187,7 +179,8 @@ def scan(
     max_range = spec.max_range if max_range is None else max_range
     origin = pose[:2] + offset * jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
     dirs = _directions(spec, pose[2])
-    r = march(ts, track_id, origin, dirs, max_range, spec.iterations, spec.max_relax)
+    r = march(ts, track_id, origin, dirs, max_range, spec.iterations, spec.refine_iterations,
+              int(np.ceil(spec.refine_fraction * spec.beams)))
     if others is not None:
         valid = jnp.ones(others.shape[0], bool) if others_valid is None else others_valid
         rb = jax.vmap(lambda b: box_ranges(origin, dirs, b, car_length, car_width))(others)
@@ -205,7 +198,7 @@ def scan_poses(
     num_beams: int = 1080,
     fov: float = 4.7,
     max_range: float = 30.0,
-    iterations: int = 48,
+    iterations: int = 12,
     angle_table: int = 2000,
     binarize: str = "gym",
 ) -> np.ndarray:

@@ -28,6 +28,7 @@ and is shared with the lateral acceleration (see `VehicleLimits`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -43,7 +44,7 @@ __all__ = [
     "prepare_reference",
     "bounds_from_widths",
     "bounds_from_map",
-    "min_curvature_offsets",
+    "min_curvature_line",
     "min_curvature_raceline",
     "spline_raceline",
     "velocity_profile",
@@ -76,9 +77,10 @@ class VehicleLimits:
     ay = v^2|kappa| uses up the longitudinal capacity:
       combine="shared": a_avail = (cap^e - ay^e)^(1/e)          (one grip pool of size cap(v))
       combine="scaled": a_avail = cap * (1 - (ay/ay_max)^e)^(1/e) (TUM ggv style)
-    Driving: a = max(a_avail - drag v^2, 0); braking: b = max(a_avail, 0) + drag v^2. So the
-    forward pass never lowers the speed (where the tyres cannot beat drag, the speed is held,
-    as in the shipped files); only braking ahead of a corner does.
+    Driving: a = max(a_avail, 0) - drag v^2 (negative past an apex where the tyres have no
+    grip left: the car then coasts against drag); braking: b = max(a_avail, 0) + drag v^2.
+    The forward pass only acts where the car is below the next point's speed limit, so a
+    car held at v_max or at the lateral limit keeps that speed (as in the shipped files).
 
     The defaults reproduce the shipped f1tenth_racetracks racelines: fitted on their files
     (accelerating rows give ax = 8 - 0.5 v - 0.02416 v^2 - ay with rms error 1e-6 m/s^2, the
@@ -121,7 +123,7 @@ class VehicleLimits:
     def accel(self, v: float, ay: float) -> float:
         """Largest forward acceleration [m/s^2] at speed v [m/s] and lateral accel ay."""
         cap = self.ax_max - self.ax_speed_slope * v
-        return max(self._avail(cap, ay) - self.drag * v * v, 0.0)
+        return self._avail(cap, ay) - self.drag * v * v
 
     def decel(self, v: float, ay: float) -> float:
         """Largest deceleration magnitude [m/s^2] (positive) at speed v and lateral accel ay."""
@@ -162,6 +164,7 @@ def velocity_profile(kappa, ds, limits: VehicleLimits = RACETRACKS_LIMITS, close
         vlim = np.minimum(limits.v_max, np.sqrt(limits.ay_max / np.maximum(k, 1e-12)))
     k_l = k.tolist()
     d_l = d.tolist()
+    vlim_l = vlim.tolist()
     acc, dec = limits.accel, limits.decel
 
     if closed:
@@ -176,10 +179,11 @@ def velocity_profile(kappa, ds, limits: VehicleLimits = RACETRACKS_LIMITS, close
                 i = order[j]
                 nx = (i + 1) % n
                 vi = vl[i]
-                a = acc(vi, vi * vi * k_l[i])
-                v2 = vi * vi + 2.0 * a * d_l[i]
-                vn = np.sqrt(v2) if v2 > 0.0 else 0.0
-                if vn < vl[nx] - 1e-12:
+                if vi >= vlim_l[nx]:
+                    continue  # limited by the next point (braking or held speed)
+                v2 = vi * vi + 2.0 * acc(vi, vi * vi * k_l[i]) * d_l[i]
+                vn = min(vlim_l[nx], math.sqrt(v2) if v2 > 1e-6 else 1e-3)
+                if abs(vn - vl[nx]) > 1e-12:
                     vl[nx] = vn
                     changed = changed or nx == i0
             v = np.asarray(vl)
@@ -195,7 +199,7 @@ def velocity_profile(kappa, ds, limits: VehicleLimits = RACETRACKS_LIMITS, close
                 vn = vl[nx]
                 b = dec(vn, vn * vn * k_l[nx])
                 v2 = vn * vn + 2.0 * b * d_l[i]
-                vi = np.sqrt(v2) if v2 > 0.0 else 0.0
+                vi = math.sqrt(v2) if v2 > 0.0 else 0.0
                 if vi < vl[i] - 1e-12:
                     vl[i] = vi
                     changed = changed or i == i0
@@ -213,12 +217,14 @@ def velocity_profile(kappa, ds, limits: VehicleLimits = RACETRACKS_LIMITS, close
         vl[-1] = min(vl[-1], float(v_end))
     for i in range(n - 1):
         vi = vl[i]
+        if vi >= vl[i + 1]:
+            continue
         v2 = vi * vi + 2.0 * acc(vi, vi * vi * k_l[i]) * d_l[i]
-        vl[i + 1] = min(vl[i + 1], np.sqrt(v2) if v2 > 0 else 0.0)
+        vl[i + 1] = min(vl[i + 1], math.sqrt(v2) if v2 > 1e-6 else 1e-3)
     for i in range(n - 2, -1, -1):
         vn = vl[i + 1]
         v2 = vn * vn + 2.0 * dec(vn, vn * vn * k_l[i + 1]) * d_l[i]
-        vl[i] = min(vl[i], np.sqrt(v2) if v2 > 0 else 0.0)
+        vl[i] = min(vl[i], math.sqrt(v2) if v2 > 0 else 0.0)
     v = np.asarray(vl)
     ax = np.zeros(n)
     ax[:-1] = (v[1:] ** 2 - v[:-1] ** 2) / (2.0 * d[:-1])
@@ -449,19 +455,13 @@ def bounds_from_map(ref: Reference, occ_map, need: float, edt: np.ndarray | None
 # --------------------------------------------------------------------------- the IQP
 
 
-def _curvature_terms(p, nrm, alpha, k1, k2):
-    """Curvature at the knots and its partial derivatives w.r.t. x', y', x'', y''."""
-    r = p + alpha[:, None] * nrm
-    d1 = k1 @ r
-    d2 = k2 @ r
-    q = d1[:, 0] ** 2 + d1[:, 1] ** 2
-    q15 = q**1.5
+def _curvature_terms(p, k1, k2):
+    """Curvature at the knots of the uniform spline through p and d kappa / d(x'', y'')."""
+    d1 = k1 @ p
+    d2 = k2 @ p
+    q15 = (d1[:, 0] ** 2 + d1[:, 1] ** 2) ** 1.5
     kap = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / q15
-    ga = d2[:, 1] / q15 - 3.0 * kap * d1[:, 0] / q
-    gb = -d2[:, 0] / q15 - 3.0 * kap * d1[:, 1] / q
-    gc = -d1[:, 1] / q15
-    gd = d1[:, 0] / q15
-    return kap, np.sqrt(q), (ga, gb, gc, gd)
+    return kap, -d1[:, 1] / q15, d1[:, 0] / q15
 
 
 def _shift(n: int, k: int) -> sp.csr_matrix:
@@ -470,132 +470,197 @@ def _shift(n: int, k: int) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(n), (i, (i + k) % n)), shape=(n, n))
 
 
-class _SparseQP:
-    """Sparse Clarabel model of one linearised minimum-curvature QP.
+def _solve_mincurv_qp(nrm, kap, gc, gd, lo, hi, kappa_max=None, ridge=1e-7):
+    """One linearised minimum-curvature QP, solved sparse with Clarabel (interior point).
 
-    Variables z = [d (alpha step), Mx, My (second-derivative changes), k (linearised
-    curvature)], each (N,). Equalities: A3 Mx = B2 (nx * d), A3 My = B2 (ny * d) (the
-    periodic (1, 4, 1) spline system, B2 = 6 * second difference) and k = kappa0 + grad .
-    (x', y', x'', y'') changes, with x' change = C1 (nx d) - S Mx / 12. Objective:
-    sum w_i k_i^2 + ridge |d|^2. Inequalities: box on d, optional |k| <= kappa_max.
-    Every row has <= 10 non-zeros, so a solve costs O(N).
+    Variables z = [a, Mx, My], each (N,): a the lateral shifts along nrm, Mx, My the changes
+    of the knot second derivatives, tied to a by the periodic (1, 4, 1) spline system
+    A3 Mx = B2 (nx * a), A3 My = B2 (ny * a) (B2 = 6 * second difference). With the first
+    derivatives frozen the curvature is k = kap + gc * Mx + gd * My. Objective:
+    sum k^2 / sum kap^2 + ridge |a|^2; box lo <= a <= hi; optional |k| <= kappa_max.
+    Every row has at most 6 non-zeros, so the KKT system factorises in O(N).
+    Returns (a, k).
     """
+    import clarabel
 
-    def __init__(self, nrm: np.ndarray, kappa_max: float | None):
-        n = len(nrm)
-        self.n = n
-        sm, s0, spl = _shift(n, -1), sp.identity(n, format="csr"), _shift(n, 1)
-        self.a3 = (sm + 4.0 * s0 + spl).tocsr()
-        self.b2 = (6.0 * (sm - 2.0 * s0 + spl)).tocsr()
-        self.c1 = (0.5 * (spl - sm)).tocsr()
-        self.sd = (spl - sm).tocsr()
-        self.nx = sp.diags(nrm[:, 0])
-        self.ny = sp.diags(nrm[:, 1])
-        self.kappa_max = kappa_max
-
-    def solve(self, kap, grads, wgt, lo, hi, ridge):
-        import clarabel
-
-        n = self.n
-        ga, gb, gc, gd = (sp.diags(g) for g in grads)
-        z = sp.csr_matrix((n, n))
-        eye = sp.identity(n, format="csr")
-        row1 = sp.hstack([-self.b2 @ self.nx, self.a3, z, z])
-        row2 = sp.hstack([-self.b2 @ self.ny, z, self.a3, z])
-        g_d = ga @ self.c1 @ self.nx + gb @ self.c1 @ self.ny
-        g_x = -(ga @ self.sd) / 12.0 + gc
-        g_y = -(gb @ self.sd) / 12.0 + gd
-        row3 = sp.hstack([-g_d, -g_x, -g_y, eye])
-        blocks = [row1, row2, row3]
-        b = [np.zeros(n), np.zeros(n), kap]
-        cones = [clarabel.ZeroConeT(3 * n)]
-        box = sp.hstack([eye, z, z, z])
-        blocks += [box, -box]
-        b += [hi, -lo]
-        ineq = 2 * n
-        if self.kappa_max is not None:
-            kb = sp.hstack([z, z, z, eye])
-            blocks += [kb, -kb]
-            b += [np.full(n, self.kappa_max), np.full(n, self.kappa_max)]
-            ineq += 2 * n
-        cones.append(clarabel.NonnegativeConeT(ineq))
-        A = sp.vstack(blocks).tocsc()
-        P = sp.block_diag([ridge * 2.0 * eye, 1e-12 * eye, 1e-12 * eye, sp.diags(2.0 * wgt)]).tocsc()
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.max_iter = 200
-        solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), np.zeros(4 * n), A, np.concatenate(b),
-                                        cones, settings)
-        res = solver.solve()
-        status = str(res.status)
-        x = np.asarray(res.x, dtype=np.float64)
-        if status not in ("Solved", "AlmostSolved") or not np.all(np.isfinite(x)):
-            raise RacelineError(f"QP solver (Clarabel) failed: {status}")
-        return x[:n], x[3 * n:], status
+    n = len(kap)
+    sm, spl = _shift(n, -1), _shift(n, 1)
+    eye = sp.identity(n, format="csr")
+    a3 = sm + 4.0 * eye + spl
+    b2 = 6.0 * (sm - 2.0 * eye + spl)
+    zero = sp.csr_matrix((n, n))
+    blocks = [
+        sp.hstack([-b2 @ sp.diags(nrm[:, 0]), a3, zero]),
+        sp.hstack([-b2 @ sp.diags(nrm[:, 1]), zero, a3]),
+    ]
+    b = [np.zeros(n), np.zeros(n)]
+    box = sp.hstack([eye, zero, zero])
+    blocks += [box, -box]
+    b += [hi, -lo]
+    ineq = 2 * n
+    if kappa_max is not None:
+        kb = sp.hstack([zero, sp.diags(gc), sp.diags(gd)])
+        blocks += [kb, -kb]
+        b += [kappa_max - kap, kappa_max + kap]
+        ineq += 2 * n
+    A = sp.vstack(blocks).tocsc()
+    scale = 2.0 / max(float(np.sum(kap**2)), 1e-12)
+    gcd = sp.diags(scale * gc * gd)
+    P = sp.bmat([[2.0 * ridge * eye, None, None],
+                 [None, sp.diags(scale * gc * gc), gcd],
+                 [None, gcd, sp.diags(scale * gd * gd)]]).tocsc()
+    q = np.concatenate([np.zeros(n), scale * gc * kap, scale * gd * kap])
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.max_iter = 200
+    settings.tol_gap_abs = settings.tol_gap_rel = 1e-7
+    settings.iterative_refinement_enable = False  # same answer here, 40% faster
+    solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), q, A, np.concatenate(b),
+                                    [clarabel.ZeroConeT(2 * n), clarabel.NonnegativeConeT(ineq)], settings)
+    res = solver.solve()
+    status = str(res.status)
+    x = np.asarray(res.x, dtype=np.float64)
+    if status not in ("Solved", "AlmostSolved") or not np.all(np.isfinite(x)):
+        if kappa_max is not None and "Infeasible" in status:
+            raise RacelineError(f"no line within the bounds keeps |kappa| <= {kappa_max} 1/m ({status})")
+        raise RacelineError(f"QP solver (Clarabel) failed: {status}")
+    return np.clip(x[:n], lo, hi), kap + gc * x[n:2 * n] + gd * x[2 * n:]
 
 
-def min_curvature_offsets(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max: float | None = None,
-                          max_iter: int = 60, tol_kappa: float = 0.01, tol_step: float = 2e-3,
-                          trust: float = 0.25, ridge: float = 1e-6, full_jacobian: bool = True,
-                          verbose: bool = False):
-    """Iterative minimum-curvature QP: offsets alpha (N,) [m] along ref.n within [lo, hi].
+def _resample_closed(xy: np.ndarray, spacing: float):
+    """Closed chord-length cubic spline through xy, resampled at equal arc length.
 
-    Each iteration linearises kappa at the current line and solves the sparse QP for the
-    step, limited to |step| <= trust radius (initially `trust` [m]): the step is kept if the
-    true objective sum(ds kappa^2) drops by at least 10% of the predicted drop, and the
-    radius grows or shrinks with the agreement (the damping of the first iterations).
-    kappa_max [1/m]: optional bound |kappa_lin| <= kappa_max (linearised, e.g. the car's
-    turning limit). Stops when the linearisation error max|kappa_lin - kappa| <= tol_kappa
-    [1/m] and the step max|d alpha| <= tol_step [m].
-    full_jacobian=False freezes the first derivatives (Heilmeier's linearisation).
-    Returns (alpha, info) with info keys iterations, lin_error, status, objective.
+    Returns (points (N, 2), right normals (N, 2), exact spacing h [m])."""
+    from scipy.interpolate import CubicSpline
+
+    pts = np.vstack([xy, xy[:1]])
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    keep = np.r_[seg > 1e-9]
+    if not keep.all():
+        xy = xy[keep]
+        pts = np.vstack([xy, xy[:1]])
+        seg = np.hypot(*np.diff(pts, axis=0).T)
+    chord = np.r_[0.0, np.cumsum(seg)]
+    spl = CubicSpline(chord, pts, bc_type="periodic")
+    tt = np.linspace(0.0, chord[-1], 8 * len(xy) + 1)
+    sp1 = np.linalg.norm(spl(tt, 1), axis=1)
+    s_dense = np.r_[0.0, np.cumsum(0.5 * (sp1[1:] + sp1[:-1]) * np.diff(tt))]
+    length = s_dense[-1]
+    n = max(int(round(length / spacing)), 8)
+    tq = np.interp(np.arange(n) * (length / n), s_dense, tt)
+    p = spl(tq)
+    d1 = spl(tq, 1)
+    t = d1 / np.linalg.norm(d1, axis=1, keepdims=True)
+    return p, np.stack([t[:, 1], -t[:, 0]], axis=1), float(length / n)
+
+
+def _ray_polyline(orig, dirs, poly, back: float = 0.3, k: int = 24):
+    """Distance t along unit rays orig + t dirs to a closed polyline (smallest t > -back).
+
+    Candidate segments are those at the k vertices nearest to each origin. Rays that hit
+    nothing get the distance to the nearest vertex (the boundaries here run alongside)."""
+    from scipy.spatial import cKDTree
+
+    m = len(poly)
+    k = min(k, m)
+    tree = cKDTree(poly)
+    dist0, idx = tree.query(orig, k=k)
+    if k == 1:
+        dist0, idx = dist0[:, None], idx[:, None]
+    a = poly[idx]  # (N, k, 2)
+    b = poly[(idx + 1) % m]
+    e = b - a
+    d = dirs[:, None, :]
+    w = a - orig[:, None, :]
+    den = d[..., 0] * e[..., 1] - d[..., 1] * e[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[..., 0] * e[..., 1] - w[..., 1] * e[..., 0]) / den
+        u = (w[..., 0] * d[..., 1] - w[..., 1] * d[..., 0]) / den
+    ok = (np.abs(den) > 1e-12) & (u >= -1e-9) & (u <= 1 + 1e-9) & (t > -back)
+    t = np.where(ok, t, np.inf)
+    best = t.min(axis=1)
+    return np.where(np.isfinite(best), best, dist0[:, 0])
+
+
+def _lipschitz_cap(b: np.ndarray, dstep: float) -> np.ndarray:
+    """Smallest bound envelope with b_i <= b_j + |i - j| * dstep (circular), for b >= 0 parts.
+
+    Caps isolated spikes (a normal ray slipping through a notch in a wall) to what the
+    neighbours allow; `dstep` [m] is the largest change per point."""
+    out = b.copy()
+    n = len(out)
+    for _ in range(2):
+        for i in range(1, 2 * n):
+            j, jp = i % n, (i - 1) % n
+            if out[j] > out[jp] + dstep:
+                out[j] = out[jp] + dstep
+        for i in range(2 * n - 2, -1, -1):
+            j, jn = i % n, (i + 1) % n
+            if out[j] > out[jn] + dstep:
+                out[j] = out[jn] + dstep
+    return out
+
+
+def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max: float | None = None,
+                       iters_min: int = 3, max_iter: int = 40, tol_kappa: float = 0.01,
+                       tol_step: float = 0.005, start: np.ndarray | None = None,
+                       verbose: bool = False):
+    """Iterative minimum-curvature QP (Heilmeier et al. 2019) inside a corridor.
+
+    The corridor is the band between the curves ref.p + lo * ref.n and ref.p + hi * ref.n
+    (lo <= 0 <= hi, [m]). Each iteration: the current line (equally spaced, spacing ~ref.h)
+    gets lateral bounds by casting its normals onto the two corridor curves; the QP with the
+    curvature linearised at the current line (first derivatives frozen) gives shifts a; the
+    first `iters_min - 1` steps are damped (a * k / iters_min); the new line is re-splined
+    and resampled at equal spacing. Stops after `iters_min` iterations once the
+    linearisation error max|kappa_lin - kappa| <= tol_kappa [1/m] and the largest shift
+    <= tol_step [m]. kappa_max [1/m] optionally bounds the linearised |kappa|. When the
+    shifts stop shrinking (a 2-cycle on a nearly flat stretch), the steps are halved and a
+    proximal term grows; neither changes the fixed point. `start` (M, 2): a closed line to
+    start from instead of ref.p (no damping then).
+    Returns (points (N, 2) of the final line, info dict: iterations, lin_error, max_step).
     """
-    nn = len(ref.p)
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
-    if lo.shape != (nn,) or hi.shape != (nn,) or np.any(lo > hi + 1e-12):
-        raise RacelineError("bounds must be (N,) arrays with lo <= hi")
-    k1, k2 = _spline_matrices(nn)
-    qp = _SparseQP(ref.n, kappa_max)
-    alpha = np.clip(np.zeros(nn), lo, hi)
-    lin_err = np.inf
-    status = ""
-    radius = float(trust)
-    it = 0
-    kap, speed, grads = _curvature_terms(ref.p, ref.n, alpha, k1, k2)
+    nn = len(ref.p)
+    if lo.shape != (nn,) or hi.shape != (nn,) or np.any(lo > hi + 1e-9) or np.any(lo > 1e-9) or np.any(hi < -1e-9):
+        raise RacelineError("bounds must be (N,) arrays with lo <= 0 <= hi")
+    right = ref.p + hi[:, None] * ref.n
+    left = ref.p + lo[:, None] * ref.n
+    if start is None:
+        p, nrm, h = ref.p, ref.n, ref.h
+        cur_lo, cur_hi = lo, hi
+        damp_iters = iters_min
+    else:
+        p, nrm, h = _resample_closed(np.asarray(start, dtype=np.float64), ref.h)
+        cur_hi = _ray_polyline(p, nrm, right)
+        cur_lo = np.minimum(-_ray_polyline(p, -nrm, left), cur_hi)
+        damp_iters = 1
+    lin_err, smax, it = np.inf, np.inf, 0
+    ridge, relax, prev = 1e-7, 1.0, np.inf
     for it in range(1, max_iter + 1):
-        if not full_jacobian:
-            grads = (np.zeros(nn), np.zeros(nn), grads[2], grads[3])
-        wgt = speed * ref.h  # ~ ds_i [m]: the objective approximates the integral of kappa^2 ds
-        f0 = float(np.sum(wgt * kap**2))
-        wn = wgt / max(f0, 1e-12)
-        lo_s = np.maximum(lo - alpha, -radius)
-        hi_s = np.minimum(hi - alpha, radius)
-        step, kap_lin, status = qp.solve(kap, grads, wn, lo_s, hi_s, ridge)
-        step = np.clip(step, lo_s, hi_s)
-        kap_lin = kap + (kap_lin - kap)  # linearised curvature at the step
-        trial = alpha + step
-        kap_t, speed_t, grads_t = _curvature_terms(ref.p, ref.n, trial, k1, k2)
-        pred = f0 - float(np.sum(wgt * kap_lin**2))
-        actual = f0 - float(np.sum(wgt * kap_t**2))
-        rho = actual / pred if pred > 1e-15 * max(f0, 1e-12) else (1.0 if actual >= 0 else -1.0)
+        k1, k2 = _spline_matrices(len(p))
+        kap, gc, gd = _curvature_terms(p, k1, k2)
+        a, k_lin = _solve_mincurv_qp(nrm, kap, gc, gd, cur_lo, cur_hi, kappa_max, ridge=ridge)
+        f = min(1.0, it / damp_iters) * relax
+        step = f * a
+        r = p + step[:, None] * nrm
+        kap_true = _curvature_terms(r, k1, k2)[0]
+        lin_err = float(np.max(np.abs(kap + f * (k_lin - kap) - kap_true)))
         smax = float(np.max(np.abs(step)))
-        lin_err = float(np.max(np.abs(kap_lin - kap_t)))
-        accepted = rho > 0.1
         if verbose:
-            print(f"iqp {it}: radius {radius:.3f} step {smax:.4f} rho {rho:.3f} lin_err {lin_err:.4f} "
-                  f"obj {f0:.5f}->{f0 - actual:.5f} max|k| {np.max(np.abs(kap_t)):.3f}")
-        if accepted:
-            alpha, kap, speed, grads = trial, kap_t, speed_t, grads_t
-            if lin_err <= tol_kappa and smax <= tol_step:
-                break
-        if rho < 0.25:
-            radius = max(0.25 * smax, 1e-4)
-        elif rho > 0.75 and smax >= 0.99 * radius:
-            radius = min(2.0 * radius, 4.0)
-        if radius <= 1e-4 and not accepted:
+            print(f"iqp {it}: N {len(p)} max shift {smax:.4f} m, lin_err {lin_err:.4f} 1/m, "
+                  f"sum k^2 ds {np.sum(kap_true**2) * h:.4f}, max|k| {np.max(np.abs(kap_true)):.3f}")
+        p, nrm, h = _resample_closed(r, ref.h)
+        cur_hi = _ray_polyline(p, nrm, right)
+        cur_lo = np.minimum(-_ray_polyline(p, -nrm, left), cur_hi)
+        if it >= damp_iters and lin_err <= tol_kappa and smax <= tol_step:
             break
-    return alpha, {"iterations": it, "lin_error": lin_err, "status": status}
+        if it > damp_iters and smax > 0.7 * prev:
+            relax = 0.5
+            ridge = min(ridge * 30.0, 1e-2)
+        prev = smax
+    return p, {"iterations": it, "lin_error": lin_err, "max_step": smax}
 
 
 # --------------------------------------------------------------------------- final line
@@ -604,8 +669,8 @@ def min_curvature_offsets(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_
 def spline_raceline(xy: np.ndarray, step: float = 0.2, samples_per_seg: int = 16):
     """Resample the closed uniform-parameter cubic spline through xy (N, 2) at equal arc length.
 
-    Returns s (M,), points (M, 2), psi (M,) [rad, 0 along +x, in (-pi, pi]], kappa (M,) and
-    the lap length [m]; the exact step is length / round(length / step).
+    Returns s (M,), points (M, 2), psi (M,) [rad, 0 along +x, in (-pi, pi]], kappa (M,) [1/m]
+    and the lap length [m]; the exact step is length / round(length / step).
     """
     from scipy.interpolate import CubicSpline
 
@@ -615,16 +680,13 @@ def spline_raceline(xy: np.ndarray, step: float = 0.2, samples_per_seg: int = 16
     spl = CubicSpline(t, np.vstack([xy, xy[:1]]), bc_type="periodic")
     tt = np.linspace(0.0, nn, nn * samples_per_seg + 1)
     sp1 = np.linalg.norm(spl(tt, 1), axis=1)
-    # arc length by Simpson-like cumulative trapezoid on a fine grid
     s_dense = np.r_[0.0, np.cumsum(0.5 * (sp1[1:] + sp1[:-1]) * np.diff(tt))]
     length = float(s_dense[-1])
     m = max(int(round(length / step)), 4)
     s = np.arange(m) * (length / m)
     tq = np.interp(s, s_dense, tt)
-    # one Newton refinement of t(s)
-    for _ in range(2):
-        s_at = np.interp(tq, tt, s_dense)
-        tq = tq - (s_at - s) / np.linalg.norm(spl(tq, 1), axis=1)
+    for _ in range(2):  # Newton refinement of t(s)
+        tq = tq - (np.interp(tq, tt, s_dense) - s) / np.linalg.norm(spl(tq, 1), axis=1)
     pts = spl(tq)
     d1 = spl(tq, 1)
     d2 = spl(tq, 2)
@@ -635,13 +697,13 @@ def spline_raceline(xy: np.ndarray, step: float = 0.2, samples_per_seg: int = 16
 
 @dataclasses.dataclass
 class RacelineResult:
-    """raceline (M, 7) [s, x, y, psi, kappa, vx, ax] (open loop, step ds); reference, alpha;
-    lap_time_s, length_m, max_curvature, min_wall_clearance_m (minus half the car width),
-    solve_s, iterations, lin_error."""
+    """raceline (M, 7) [s, x, y, psi, kappa, vx, ax] (open loop, equal step); the reference
+    line and the corridor bounds lo/hi [m] on it; lap_time_s [s], length_m [m], max_curvature
+    [1/m], min_wall_clearance_m [m] (wall distance minus half the car width), solve_s [s],
+    iterations and final linearisation error [1/m] of the IQP."""
 
     raceline: np.ndarray
     reference: Reference
-    alpha: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
     lap_time_s: float
@@ -667,62 +729,83 @@ def min_curvature_raceline(centerline: np.ndarray, occ_map=None, *, vehicle_widt
                            margin: float = 0.05, spacing: float = 0.25, step: float = 0.2,
                            limits: VehicleLimits = RACETRACKS_LIMITS, kappa_max: float | None = None,
                            smooth: float = 0.0, edt: np.ndarray | None = None,
-                           repair_iters: int = 3) -> RacelineResult:
+                           repair_iters: int = 3, verbose: bool = False) -> RacelineResult:
     """Centerline (N, 4) [x, y, w_right, w_left] -> minimum-curvature raceline with speeds.
 
-    With `occ_map` (an OccupancyMap) the lateral box comes from the map's distance field
-    (clearance >= vehicle_width/2 + margin along each normal) and the reported clearance is
-    measured on the map; otherwise both come from the widths. If the final line dips below
-    the required clearance between knots, the box is tightened there and the QP re-solved.
-    spacing [m]: optimisation point spacing; step [m]: output spacing.
+    vehicle_width [m] (default 0.31) and margin [m]: the line keeps vehicle_width/2 + margin
+    from the walls. With `occ_map` (an OccupancyMap) the walls are the map's (distance field,
+    see `wall_clearance`), else the widths. If the final line dips below the clearance
+    between knots, the corridor is narrowed there and the IQP continued (repair_iters).
+    spacing [m]: optimisation point spacing; step [m]: output spacing; kappa_max [1/m]:
+    optional curvature bound; smooth [m]: centerline pre-smoothing (see prepare_reference).
     """
     t0 = time.perf_counter()
-    if vehicle_width < 0 or margin < 0:
+    if not (vehicle_width >= 0 and margin >= 0):
         raise RacelineError("vehicle_width and margin must be >= 0")
     half = 0.5 * vehicle_width
     need = half + margin
     ref = prepare_reference(centerline, spacing=spacing, smooth=smooth)
     clear_fn = None
     if occ_map is not None:
+        if edt is None:
+            from .maps import distance_field
+
+            edt = distance_field(occ_map)
         clear_fn = _edt_sampler(occ_map, edt)
-        lo, hi = bounds_from_map(ref, occ_map, need, edt=edt)
+        # plan with a quarter cell more (the bilinear distance field ripples along pixel
+        # staircases between the knots), take the narrowest of neighbouring knots, and cap
+        # spikes where a normal slips into a notch of the wall
+        lo, hi = bounds_from_map(ref, occ_map, need + 0.25 * occ_map.resolution, edt=edt)
+        hi = _lipschitz_cap(np.minimum.reduce([hi, np.roll(hi, 1), np.roll(hi, -1)]), ref.h)
+        lo = -_lipschitz_cap(np.minimum.reduce([-lo, np.roll(-lo, 1), np.roll(-lo, -1)]), ref.h)
+        hi, lo = np.maximum(hi, 0.0), np.minimum(lo, 0.0)
     else:
         lo, hi = bounds_from_widths(ref, need)
     lo0, hi0 = lo.copy(), hi.copy()
-    info = {}
+    info: dict = {}
+    iters = 0
+    line = None
     for rep in range(repair_iters + 1):
-        alpha, info = min_curvature_offsets(ref, lo, hi, kappa_max=kappa_max)
-        r = ref.p + alpha[:, None] * ref.n
-        s, pts, psi, kap, length = spline_raceline(r, step=step)
+        line, info = min_curvature_line(ref, lo, hi, kappa_max=kappa_max, start=line, verbose=verbose)
+        iters += info["iterations"]
+        s, pts, psi, kap, length = spline_raceline(line, step=step)
+        mid = 0.5 * (pts + np.roll(pts, -1, axis=0))
         if clear_fn is not None:
-            clr = clear_fn(pts)
-            # dense check between output points too
-            mid = 0.5 * (pts + np.roll(pts, -1, axis=0))
-            clr = np.minimum(clr, clear_fn(mid))
+            clr = np.minimum(clear_fn(pts), clear_fn(mid))
         else:
-            clr = _width_clearance(ref, alpha, pts)
+            clr = np.minimum(_width_clearance(ref, pts), _width_clearance(ref, mid))
         deficit = need - 1e-3 - clr
         if rep == repair_iters or np.all(deficit <= 0):
             break
-        # tighten the box at the knots nearest to the violations
+        # narrow the corridor at the reference points nearest to the violations
         bad = np.flatnonzero(deficit > 0)
-        kn = _nearest_knots(r, pts[bad])
-        for j, dfc in zip(kn, deficit[bad]):
-            for jj in (j - 1, j, (j + 1) % len(r)):
-                jj %= len(r)
-                if alpha[jj] >= 0:
-                    hi[jj] = max(lo[jj], min(hi[jj], alpha[jj] - dfc - 0.005))
+        j = _nearest_knots(ref.p, pts[bad])
+        lat = np.einsum("ij,ij->i", pts[bad] - ref.p[j], ref.n[j])
+        nref = len(ref.p)
+        taper = 6
+        cut_hi = np.zeros(nref)
+        cut_lo = np.zeros(nref)
+        for jj, la, dfc in zip(j, lat, deficit[bad]):
+            if la >= 0:
+                hi[jj] = min(hi[jj], la)
+            else:
+                lo[jj] = max(lo[jj], la)
+            for dq in range(-taper, taper + 1):
+                q = (jj + dq) % nref
+                cut = (dfc + 0.005) * (1.0 - abs(dq) / (taper + 1))
+                if la >= 0:
+                    cut_hi[q] = max(cut_hi[q], cut)
                 else:
-                    lo[jj] = min(hi[jj], max(lo[jj], alpha[jj] + dfc + 0.005))
+                    cut_lo[q] = max(cut_lo[q], cut)
+        hi = np.maximum(hi - cut_hi, 0.0)
+        lo = np.minimum(lo + cut_lo, 0.0)
     ds = length / len(s)
     v, ax = velocity_profile(kap, ds, limits=limits, closed=True)
-    lt = lap_time(v, ds)
     race = np.column_stack([s, pts, psi, kap, v, ax])
     return RacelineResult(
-        raceline=race, reference=ref, alpha=alpha, lo=lo0, hi=hi0, lap_time_s=lt, length_m=length,
+        raceline=race, reference=ref, lo=lo0, hi=hi0, lap_time_s=lap_time(v, ds), length_m=length,
         max_curvature=float(np.max(np.abs(kap))), min_wall_clearance_m=float(np.min(clr) - half),
-        solve_s=time.perf_counter() - t0, iterations=int(info.get("iterations", 0)),
-        lin_error=float(info.get("lin_error", np.nan)))
+        solve_s=time.perf_counter() - t0, iterations=iters, lin_error=float(info["lin_error"]))
 
 
 def _nearest_knots(r: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -731,11 +814,10 @@ def _nearest_knots(r: np.ndarray, q: np.ndarray) -> np.ndarray:
     return cKDTree(r).query(q)[1]
 
 
-def _width_clearance(ref: Reference, alpha: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Clearance [m] of output points from the width-defined walls (via the nearest knot's frame)."""
-    r = ref.p + alpha[:, None] * ref.n
-    j = _nearest_knots(r, pts)
-    lat = alpha[j] + np.einsum("ij,ij->i", pts - r[j], ref.n[j])
+def _width_clearance(ref: Reference, pts: np.ndarray) -> np.ndarray:
+    """Clearance [m] of points from the width-defined walls, in the nearest reference point's frame."""
+    j = _nearest_knots(ref.p, pts)
+    lat = np.einsum("ij,ij->i", pts - ref.p[j], ref.n[j])
     return np.minimum(ref.w_right[j] - lat, ref.w_left[j] + lat)
 
 

@@ -78,7 +78,6 @@ def main():
     ap.add_argument("--track", default="default")
     ap.add_argument("--sizes", default="1,64,1024,4096")
     ap.add_argument("--min-time", type=float, default=2.0, help="seconds per measurement")
-    ap.add_argument("--iterations", type=int, default=lidar.LidarSpec().iterations)
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--json", action="store_true", help="print only the JSON line")
     args = ap.parse_args()
@@ -92,17 +91,22 @@ def main():
         if not args.json:
             print(json.dumps(r))
 
-    configs = [("scan", 1080, 1, args.iterations), ("scan", 108, 10, args.iterations)]
+    # jaxrace's default marching (12 steps + 36 for the beams still running), and in the same
+    # run the baselines: a naive fixed 24-step trace and plain 48 steps (parity-grade, no refine)
+    schemes = [("scan", {})]
     if not args.no_baseline:
-        configs += [("scan_naive24", 1080, 1, 24), ("scan_naive24", 108, 10, 24)]
-    for what, beams, stride, iters in configs:
-        spec = lidar.LidarSpec(stride=stride, iterations=iters)
-        for n in sizes:
-            repeats = max(1, min(64, 65536 // (n * max(beams // 108, 1))))
-            poses = free_poses(data[0], repeats * n, rng).reshape(repeats, n, 3)
-            c, per_s = bench_scan(ts, jnp.asarray(poses), spec, repeats, args.min_time)
-            log({"what": "scan" if what == "scan" else what, "beams": beams, "num_envs": n,
-                 "per_s": round(per_s, 1), "compile_s": round(c, 3), "iterations": iters})
+        schemes += [("scan_naive24", {"iterations": 24, "refine_iterations": 0}),
+                    ("scan_plain48", {"iterations": 48, "refine_iterations": 0})]
+    for what, kw in schemes:
+        for beams, stride in ((1080, 1), (108, 10)):
+            spec = lidar.LidarSpec(stride=stride, **kw)
+            for n in sizes:
+                repeats = max(1, min(64, 65536 // (n * max(beams // 108, 1))))
+                poses = free_poses(data[0], repeats * n, rng).reshape(repeats, n, 3)
+                c, per_s = bench_scan(ts, jnp.asarray(poses), spec, repeats, args.min_time)
+                log({"what": what, "beams": beams, "num_envs": n, "per_s": round(per_s, 1),
+                     "compile_s": round(c, 3), "iterations": spec.iterations,
+                     "refine_iterations": spec.refine_iterations})
     for n in sizes:
         repeats = max(1, min(256, 262144 // n))
         c, per_s = bench_vehicle(n, repeats, args.min_time)

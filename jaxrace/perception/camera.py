@@ -210,7 +210,8 @@ def depth_along_ray(pose, bearing: float, p: CameraParams) -> float:
     return float(tmin if tmin > 0 else tmax)
 
 
-def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None):
+def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None,
+                       visible: bool = True):
     """One camera frame: the detection of the opponent at ``pose`` or None.
 
     The visible opponent is detected with probability ``1 - miss_prob``: its true box with
@@ -218,10 +219,11 @@ def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None
     :func:`default_range_model`), bearing from the box centre, depth along the bearing ray to
     the near face plus noise, replaced by ``r_yolo`` with probability ``depth_dropout``. With no
     detection, a false positive (random box) is returned with probability
-    ``false_positive_rate`` (flagged ``false_positive``).
+    ``false_positive_rate`` (flagged ``false_positive``). ``visible=False`` (e.g. the car is
+    occluded by a wall) leaves only the false positives.
     """
     abc = default_range_model(p) if abc is None else abc
-    box = true_bbox(pose, p)
+    box = true_bbox(pose, p) if visible else None
     if box is not None and rng.random() >= p.miss_prob:
         nb = np.asarray(box) + p.pixel_sigma * rng.standard_normal(4)
         nb[2] = max(nb[2], nb[0] + 1.0)

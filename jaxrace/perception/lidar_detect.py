@@ -62,6 +62,7 @@ class DetectorParams:
     car_width: float = 0.31
     size_tol: float = 0.12         # allowed excess of the visible extent over the car size [m]
     min_extent: float = 0.08       # clusters whose longest visible side is shorter are dropped [m]
+    max_missing: int | None = None  # more consecutive no-return beams always break a cluster
 
     def __post_init__(self):
         if self.criterion not in CRITERIA:
@@ -72,6 +73,8 @@ class DetectorParams:
             raise ValueError("need dtheta_deg > 0 and car_length >= car_width > 0")
         if self.min_points < 2:
             raise ValueError(f"min_points must be >= 2, got {self.min_points}")
+        if self.max_missing is not None and self.max_missing < 0:
+            raise ValueError(f"max_missing must be None or >= 0, got {self.max_missing}")
 
 
 @dataclass(frozen=True)
@@ -117,8 +120,14 @@ def scan_to_points(ranges, angle_min: float, angle_increment: float,
     return pts, a[ok], idx
 
 
-def adaptive_breakpoints(points, angles, lambda_deg: float = 10.0, sigma_r: float = 0.01):
-    """Cluster labels (M,) for points in angular order (Borges & Aldon adaptive breakpoints)."""
+def adaptive_breakpoints(points, angles, lambda_deg: float = 10.0, sigma_r: float = 0.01,
+                         index=None, max_missing: int | None = None):
+    """Cluster labels (M,) for points in angular order (Borges & Aldon adaptive breakpoints).
+
+    With beam ``index`` (M,) and ``max_missing``, more than ``max_missing`` no-return beams
+    between two returns always start a new cluster (free space was seen between them; without
+    this, a far return next to a run of out-of-range beams widens the threshold enough to
+    bridge to a near object)."""
     pts = np.asarray(points, dtype=float)
     n = len(pts)
     if n == 0:
@@ -131,6 +140,8 @@ def adaptive_breakpoints(points, angles, lambda_deg: float = 10.0, sigma_r: floa
     dmax = np.where(denom > 1e-6, r_prev * np.sin(dphi) / np.maximum(denom, 1e-6), np.inf)
     dmax = np.where(dphi < lam, dmax, 0.0) + 3.0 * sigma_r  # beyond lambda: always break
     brk = gap > dmax
+    if index is not None and max_missing is not None:
+        brk |= np.diff(np.asarray(index)) > max_missing + 1
     return np.concatenate([[0], np.cumsum(brk)]).astype(int)
 
 
@@ -236,12 +247,18 @@ def detect_cars(ranges, angle_min: float, angle_increment: float,
     ``car_width + size_tol`` (or ``car_length + size_tol`` when the longer side is a width).
     """
     p = params
-    pts, ang, _ = scan_to_points(ranges, angle_min, angle_increment, p.range_min, p.range_max)
-    labels = adaptive_breakpoints(pts, ang, p.lambda_deg, p.sigma_r)
+    pts, ang, idx = scan_to_points(ranges, angle_min, angle_increment, p.range_min, p.range_max)
+    labels = adaptive_breakpoints(pts, ang, p.lambda_deg, p.sigma_r, idx, p.max_missing)
     out = []
+    # any rectangle holding a cluster is at least as long (diagonal) as the cluster's spread
+    # from its first point, so clusters spreading beyond the largest car-sized box's diagonal
+    # can be dropped before the (costly) L-shape fit without changing the result
+    diag = math.hypot(p.car_length + p.size_tol, p.car_width + p.size_tol)
     for k in np.unique(labels):
         cp = pts[labels == k]
         if len(cp) < p.min_points:
+            continue
+        if np.max(np.hypot(*(cp - cp[0]).T)) > diag + 1e-9:
             continue
         box = lshape_fit(cp, p.criterion, p.dtheta_deg, p.d0, p.refine)
         lo, hi = sorted(box.extents)

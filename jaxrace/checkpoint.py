@@ -1,0 +1,162 @@
+"""Checkpoints of a full TrainState (params, optimizer, normaliser, envs, opponents, key, update).
+
+A checkpoint is a directory:
+
+- ``state.msgpack``: `flax.serialization.msgpack_serialize` of the TrainState's state dict
+  (nested dicts of numpy arrays; readable without the trainer via `load_raw`:
+  ``d["params"]["params"]["actor_0"]["kernel"]``, ``d["obs_norm"]["mean"]``, ...).
+- ``meta.json``: ``format_version``, ``obs_version`` (`jaxrace.obs_layout.OBS_VERSION`),
+  ``obs_layout``, the full ``config`` (Config.to_dict), ``update``, ``jax_version``, ``created``
+  and any ``extra`` fields (the train script adds timing and metrics rows written so far).
+
+Writes are atomic (a temporary sibling directory renamed into place), so an interrupted save
+never destroys the previous checkpoint. `restore` checks the format and observation versions and
+that the saved config matches the one given (except fields in `RESUME_MUTABLE`), raising
+CheckpointError with the differing fields; leaf shapes and dtypes are checked too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import serialization
+
+from jaxrace import obs_layout as OL
+from jaxrace.config import Config
+
+__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_raw", "load_meta",
+           "restore", "check_config", "RESUME_MUTABLE"]
+
+FORMAT_VERSION = 1
+STATE_FILE = "state.msgpack"
+META_FILE = "meta.json"
+# Config fields a resumed run may change (they do not alter shapes or the computation per update;
+# num_updates changes the LR-anneal horizon, so a longer run is no longer bit-identical).
+RESUME_MUTABLE = ("chunk_updates", "num_updates")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, corrupt or incompatible with this code / config."""
+
+
+def save_checkpoint(directory, state, config: Config, extra: dict | None = None) -> Path:
+    """Write `state` (a TrainState, possibly sharded) and metadata to `directory` atomically."""
+    directory = Path(directory)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    host = jax.device_get(state)
+    blob = serialization.msgpack_serialize(serialization.to_state_dict(host))
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "obs_version": OL.OBS_VERSION,
+        "obs_layout": OL.layout_dict(),
+        "config": config.to_dict(),
+        "update": int(np.asarray(host.update)),
+        "jax_version": jax.__version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        **(extra or {}),
+    }
+    tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    (tmp / STATE_FILE).write_bytes(blob)
+    (tmp / META_FILE).write_text(json.dumps(meta, indent=1, default=_json_default))
+    old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
+    if directory.exists():
+        directory.rename(old)
+    tmp.rename(directory)
+    if old.exists():
+        shutil.rmtree(old)
+    return directory
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x)}")
+
+
+def load_meta(directory) -> dict:
+    """meta.json of a checkpoint, with format / observation-version checks."""
+    directory = Path(directory)
+    f = directory / META_FILE
+    if not f.is_file():
+        raise CheckpointError(f"no checkpoint at {directory} (missing {META_FILE})")
+    try:
+        meta = json.loads(f.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"corrupt {f}: {e}") from None
+    fv = meta.get("format_version")
+    if fv != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {directory} has format_version {fv}; this code reads "
+                              f"version {FORMAT_VERSION}")
+    ov = meta.get("obs_version")
+    if ov != OL.OBS_VERSION:
+        raise CheckpointError(f"checkpoint {directory} was trained on observation layout "
+                              f"version {ov}, but jaxrace.obs_layout.OBS_VERSION is "
+                              f"{OL.OBS_VERSION}: the policy's inputs would not match")
+    return meta
+
+
+def load_raw(directory) -> tuple[dict, dict]:
+    """(state dict of numpy arrays, meta) without needing a target structure."""
+    meta = load_meta(directory)
+    f = Path(directory) / STATE_FILE
+    if not f.is_file():
+        raise CheckpointError(f"checkpoint {directory} lacks {STATE_FILE}")
+    try:
+        sd = serialization.msgpack_restore(f.read_bytes())
+    except Exception as e:  # msgpack raises several types
+        raise CheckpointError(f"corrupt {f}: {e}") from None
+    return sd, meta
+
+
+def check_config(saved: Config, current: Config, allow=RESUME_MUTABLE) -> None:
+    """Raise CheckpointError naming every field (outside `allow`) that differs."""
+    a, b = saved.to_dict(), current.to_dict()
+    diff = [k for k in a if k not in allow and a[k] != b.get(k)]
+    if diff:
+        lines = ", ".join(f"{k}: saved {a[k]!r} vs now {b.get(k)!r}" for k in diff)
+        raise CheckpointError(f"checkpoint config differs from the requested one ({lines})")
+
+
+def restore(directory, ppo, check: bool = True):
+    """Load a checkpoint into a TrainState shaped like `ppo.init`'s (sharded if ppo is).
+
+    Returns (state, meta). With check=True the saved config must match ppo.cfg (see
+    check_config).
+    """
+    sd, meta = load_raw(directory)
+    try:
+        saved_cfg = Config.from_dict(meta["config"])
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {directory} has an unreadable config: {e}") from None
+    if check:
+        check_config(saved_cfg, ppo.cfg)
+    target = jax.eval_shape(ppo.init, jax.random.PRNGKey(0))
+    try:
+        state = serialization.from_state_dict(target, sd)
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {directory} does not match the train state: {e}") \
+            from None
+    leaves_t, treedef = jax.tree.flatten(target)
+    leaves_s = treedef.flatten_up_to(state)
+    out = []
+    for t, s in zip(leaves_t, leaves_s):
+        s = np.asarray(s)
+        if s.shape != t.shape or s.dtype != t.dtype:
+            raise CheckpointError(f"checkpoint {directory}: a leaf has shape {s.shape} "
+                                  f"{s.dtype}, expected {t.shape} {t.dtype}")
+        out.append(s)
+    state = jax.tree.unflatten(treedef, out)
+    sh = ppo.state_shardings()
+    state = jax.device_put(state, sh) if sh is not None else jax.device_put(state)
+    return state, meta

@@ -1,0 +1,262 @@
+"""Export a trained policy to a numpy-only file for the car (read by `jaxrace.inference`).
+
+    arrays = export_arrays(params, obs_mean, obs_var, config_dict, env_dict, raceline_xy=...,
+                           raceline_length=...)       # format-independent core
+    save_policy("policy.npz", arrays)
+    export_checkpoint("runs/x/ckpt", "policy.npz")     # the thin adapter for jaxrace.checkpoint
+
+File format ``jaxrace-policy`` version 1, an ``.npz`` archive (`numpy.savez`, no pickles):
+
+- ``meta``: a 0-d unicode array holding JSON: ``format``, ``format_version``, ``layers`` (actor
+  Dense layer names in forward order, ``actor_0 .. actor_{k-1}, actor_out``), ``hidden``,
+  ``activation`` (between layers, none after the last), ``action_dist``, ``obs_norm``
+  (``enabled``, ``eps``, ``clip``, ``count``: z = clip((obs - mean) / sqrt(var + eps), -clip,
+  clip)), ``action`` (``steer_max`` rad, ``speed_min`` / ``speed_max`` m/s: steer = a0 steer_max,
+  speed = speed_min + (a1 + 1) / 2 (speed_max - speed_min), a = tanh(head) in [-1, 1]),
+  ``obs_layout`` (`jaxrace.obs_layout.layout_dict()`), ``raceline`` (``track``, ``length`` m,
+  ``num_points``), ``env`` (the env parameters given), ``config`` (the trainer's Config dict, for
+  provenance), ``source``, ``created``, ``jaxrace_version``.
+- ``<layer>.kernel`` (in, out) and ``<layer>.bias`` (out,) float32 for every layer; ``log_std``
+  (2,); ``obs_mean``, ``obs_var`` (162,) float32; ``raceline_xy`` (N, 2) float32 m: the exact
+  points the env used (spacing length / N).
+
+Why npz rather than safetensors: the car then needs nothing but numpy (already a dependency of
+any ROS Python node) -- safetensors would add a compiled package to the car's environment for no
+gain at this size (~300 kB); npz holds arrays of any dtype and a JSON string with no pickle
+(``np.load(allow_pickle=False)``), so loading an untrusted file cannot run code, like
+safetensors; and it is a zip of ``.npy`` files, readable from C++ (cnpy) or by hand.
+
+Bump FORMAT_VERSION (in `jaxrace.inference`) whenever an entry's meaning changes; the loader
+refuses newer files with a clear message.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from jaxrace import __version__, obs_layout as OL
+from jaxrace.inference import FORMAT_NAME, FORMAT_VERSION, Policy
+
+__all__ = ["export_arrays", "save_policy", "checkpoint_export_inputs", "export_checkpoint",
+           "jax_reference_policy", "flax_params_from_policy", "trainer_norm_eps"]
+
+_CONFIG_KEYS = ("hidden", "activation", "action_dist", "norm_obs", "obs_clip")
+_ENV_KEYS = ("steer_max", "speed_min", "speed_max")
+
+
+def trainer_norm_eps() -> float:
+    """The eps of the trainer's observation normaliser (jaxrace.ppo; imports JAX)."""
+    from jaxrace import ppo
+
+    return float(getattr(ppo, "NORM_EPS", getattr(ppo, "_NORM_EPS", None)))
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.generic, np.ndarray)) or type(x).__module__.startswith("jax"):
+        a = np.asarray(x)
+        return a.item() if a.ndim == 0 else a.tolist()
+    return x
+
+
+def export_arrays(
+    params: Mapping,
+    obs_mean,
+    obs_var,
+    config_dict: Mapping[str, Any],
+    env_dict: Mapping[str, Any],
+    *,
+    obs_count=None,
+    norm_eps: float | None = None,
+    raceline_xy=None,
+    raceline_length: float | None = None,
+    track: str | None = None,
+    source: Any = None,
+) -> dict[str, np.ndarray]:
+    """The policy file's entries (name -> numpy array, ``meta`` a JSON string array).
+
+    params: the flax params ({"params": {...}} or the inner dict) of `jaxrace.networks.
+    ActorCritic`; only the actor and log_std are kept. obs_mean / obs_var: (162,) normaliser
+    statistics. config_dict: needs hidden, activation, action_dist, norm_obs, obs_clip (the
+    trainer's Config.to_dict()). env_dict: needs steer_max (rad), speed_min, speed_max (m/s).
+    norm_eps: default the trainer's. raceline_xy (N, 2) m and raceline_length m: the env's
+    resampled line (stored for the car's observation builder).
+    """
+    p = params.get("params", params) if isinstance(params, Mapping) else None
+    if not isinstance(p, Mapping):
+        raise TypeError(f"params must be a mapping of flax params, got {type(params)}")
+    miss = [k for k in _CONFIG_KEYS if k not in config_dict]
+    if miss:
+        raise ValueError(f"config_dict lacks {miss}")
+    miss = [k for k in _ENV_KEYS if k not in env_dict]
+    if miss:
+        raise ValueError(f"env_dict lacks {miss}")
+    hidden = [int(h) for h in config_dict["hidden"]]
+    names = [f"actor_{i}" for i in range(len(hidden))] + ["actor_out"]
+    out: dict[str, np.ndarray] = {}
+    width = OL.OBS_SIZE
+    for name, size in zip(names, hidden + [2]):
+        if name not in p:
+            raise ValueError(f"params lack layer {name!r} (have {sorted(p)})")
+        w = np.asarray(p[name]["kernel"], np.float32)
+        b = np.asarray(p[name]["bias"], np.float32)
+        if w.shape != (width, size) or b.shape != (size,):
+            raise ValueError(f"layer {name}: kernel {w.shape} / bias {b.shape}, expected "
+                             f"{(width, size)} / {(size,)} from config hidden={hidden}")
+        if not (np.isfinite(w).all() and np.isfinite(b).all()):
+            raise ValueError(f"layer {name} has non-finite weights")
+        out[f"{name}.kernel"], out[f"{name}.bias"] = w, b
+        width = size
+    out["log_std"] = np.asarray(p.get("log_std", np.zeros(2)), np.float32).reshape(2)
+    mean = np.asarray(obs_mean, np.float32)
+    var = np.asarray(obs_var, np.float32)
+    if mean.shape != (OL.OBS_SIZE,) or var.shape != (OL.OBS_SIZE,):
+        raise ValueError(f"obs_mean / obs_var must be ({OL.OBS_SIZE},), got {mean.shape} / "
+                         f"{var.shape}")
+    if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()):
+        raise ValueError("obs_mean / obs_var must be finite, var >= 0")
+    out["obs_mean"], out["obs_var"] = mean, var
+    raceline = None
+    if raceline_xy is not None:
+        xy = np.asarray(raceline_xy, np.float32)
+        if xy.ndim != 2 or xy.shape[1] != 2 or raceline_length is None:
+            raise ValueError(f"raceline_xy must be (N, 2) with raceline_length, got {xy.shape}")
+        out["raceline_xy"] = xy
+        # the env computes in float32: store the float32 length (exactly representable)
+        raceline = {"track": track, "length": float(np.float32(raceline_length)),
+                    "length_f64": float(raceline_length), "num_points": int(xy.shape[0])}
+    eps = trainer_norm_eps() if norm_eps is None else float(norm_eps)
+    meta = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "layers": names,
+        "hidden": hidden,
+        "activation": str(config_dict["activation"]),
+        "action_dist": str(config_dict["action_dist"]),
+        "obs_norm": {"enabled": bool(config_dict["norm_obs"]), "eps": eps,
+                     "clip": float(config_dict["obs_clip"]),
+                     "count": None if obs_count is None else float(np.asarray(obs_count)),
+                     "formula": "clip((obs - mean) / sqrt(var + eps), -clip, clip)"},
+        "action": {"steer_max": float(env_dict["steer_max"]),
+                   "speed_min": float(env_dict["speed_min"]),
+                   "speed_max": float(env_dict["speed_max"]),
+                   "formula": "a = tanh(head); steer = a0 steer_max; speed = speed_min + "
+                              "(a1 + 1) / 2 (speed_max - speed_min)"},
+        "obs_layout": OL.layout_dict(),
+        "raceline": raceline,
+        "env": _jsonable(dict(env_dict)),
+        "config": _jsonable(dict(config_dict)),
+        "source": _jsonable(source),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "jaxrace_version": __version__,
+    }
+    out["meta"] = np.array(json.dumps(meta))
+    Policy(out, meta)  # validate with the car's own loader
+    return out
+
+
+def save_policy(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path:
+    """Write the entries to an .npz file atomically (temporary sibling renamed into place)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"policy files end in .npz, got {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+# ----------------------------------------------------------------------------- checkpoint adapter
+
+
+def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = None) -> dict:
+    """export_arrays' keyword inputs from a `jaxrace.checkpoint` directory (imports JAX).
+
+    Reads ``params``, ``obs_norm`` {mean, var, count} and meta ``config``; the env parameters
+    are built as `jaxrace.ppo.PPO` builds them (EnvParams defaults, speed_max from the Config);
+    the raceline is the env's resampled line of `track` (default: the Config's first track).
+    """
+    from jaxrace.checkpoint import load_raw
+    from jaxrace.config import Config
+    from jaxrace.env import EnvConfig, RaceEnv
+    from jaxrace.track import load_trackset
+
+    sd, meta = load_raw(checkpoint)
+    cfg = Config.from_dict(meta["config"])
+    try:
+        params = sd["params"]
+        norm = sd["obs_norm"]
+        mean, var, count = norm["mean"], norm["var"], norm["count"]
+    except KeyError as e:
+        raise ValueError(f"checkpoint {checkpoint} lacks {e.args[0]!r} (params / obs_norm "
+                         "mean, var, count)") from None
+    track = track or cfg.track[0]
+    ts, data = load_trackset([track])
+    env = RaceEnv(EnvConfig(num_agents=cfg.num_agents, substeps=cfg.substeps,
+                            lidar_iterations=cfg.lidar_iterations))
+    ep = env.default_params(ts, max_time=float(cfg.max_time), speed_max=float(cfg.speed_max))
+    env_dict = {"steer_max": float(ep.steer_max), "speed_min": float(ep.speed_min),
+                "speed_max": float(ep.speed_max), "dt": float(ep.dt), "substeps": cfg.substeps,
+                "control_period": float(ep.dt) * cfg.substeps, "num_agents": cfg.num_agents,
+                "lidar_iterations": cfg.lidar_iterations}
+    return dict(params=params, obs_mean=mean, obs_var=var, obs_count=count,
+                config_dict=cfg.to_dict(), env_dict=env_dict,
+                raceline_xy=np.asarray(ts.line_xy[0]), raceline_length=float(ts.length[0]),
+                track=str(track),
+                source={"checkpoint": os.path.abspath(os.fspath(checkpoint)),
+                        "update": meta.get("update"), "created": meta.get("created")})
+
+
+def export_checkpoint(checkpoint, out, track: str | None = None) -> Path:
+    """Export a checkpoint directory to the policy file `out` (.npz)."""
+    return save_policy(out, export_arrays(**checkpoint_export_inputs(checkpoint, track)))
+
+
+# ----------------------------------------------------------------------------- JAX references
+
+
+def jax_reference_policy(params, obs_mean, obs_var, config_dict: Mapping[str, Any]):
+    """The trainer's deterministic action as a jitted JAX function obs (..., 162) -> (..., 2).
+
+    Runs `jaxrace.ppo.PPO.act_deterministic` itself (normaliser, ActorCritic, make_dist(...)
+    .mode()) on a PPO shell holding only the Config and the network, so parity tests compare
+    against the trainer's code, not a copy of it.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrace.config import Config
+    from jaxrace.networks import ActorCritic
+    from jaxrace.ppo import PPO, RunningStats
+
+    cfg = Config.from_dict(dict(config_dict))
+    shell = object.__new__(PPO)
+    shell.cfg = cfg
+    shell.net = ActorCritic(action_dim=2, hidden=tuple(cfg.hidden), activation=cfg.activation,
+                            init_log_std=float(cfg.init_log_std))
+    stats = RunningStats(jnp.asarray(obs_mean, jnp.float32), jnp.asarray(obs_var, jnp.float32),
+                         jnp.asarray(1.0, jnp.float32))
+    params = jax.tree.map(jnp.asarray, params)
+    return jax.jit(lambda obs: shell.act_deterministic(params, stats, obs))
+
+
+def flax_params_from_policy(policy: Policy) -> dict:
+    """Flax ActorCritic params from an exported policy (critic zeroed: it does not act)."""
+    p: dict[str, Any] = {}
+    for name, (w, b) in zip(policy.meta["layers"], policy.layers):
+        p[name] = {"kernel": w, "bias": b}
+        c = name.replace("actor", "critic")
+        cw = np.zeros((w.shape[0], 1 if c == "critic_out" else w.shape[1]), np.float32)
+        p[c] = {"kernel": cw, "bias": np.zeros(cw.shape[1], np.float32)}
+    p["log_std"] = policy.log_std
+    return {"params": p}

@@ -1,0 +1,705 @@
+"""Run an exported jaxrace policy on the car: numpy and the standard library only (no JAX).
+
+    policy = Policy.load("policy.npz")                  # written by scripts/export_policy.py
+    builder = ObservationBuilder.from_policy(policy)     # or .from_raceline_csv(path)
+    driver = Driver(policy, builder)
+    steer, speed = driver.step(ranges, ego_pose, ego_vel, opp_pose, opp_vel)   # rad, m/s
+
+`ObservationBuilder.build` turns what the car measures into the (162,) observation of
+`jaxrace.obs_layout` by calling the *same* `jaxrace.observation.build_observation` and
+`project` the JAX env uses, here with a numpy namespace, so the layout is written once.
+`Policy.act` maps an observation to a clipped (steer, speed) command; `Driver` ties both
+together and remembers the previous command (an observation input).
+
+Units: m, rad, s; poses are [x, y, yaw] in the map frame; velocities [vx, vy, yaw rate] in the
+car's body frame (m/s, m/s, rad/s), as nav_msgs/Odometry's twist gives them.
+
+The file format (``FORMAT_NAME`` v``FORMAT_VERSION``, written by `jaxrace.export`) is an
+``.npz`` archive: ``meta`` (a JSON string) plus plain float32 arrays (see `jaxrace.export`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import zipfile
+from typing import Any, Sequence
+
+import numpy as np
+
+from jaxrace import obs_layout as OL
+from jaxrace.observation import build_observation, project
+
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "PolicyFormatError", "Policy", "ObservationBuilder",
+           "Driver", "resample_closed_np", "scan_angles_ok", "FAST_NP"]
+
+FORMAT_NAME = "jaxrace-policy"
+FORMAT_VERSION = 1
+ACTIVATIONS = ("relu", "tanh", "elu", "silu")
+ACTION_DISTS = ("gaussian", "tanh")
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # as jaxrace.networks
+
+
+class PolicyFormatError(ValueError):
+    """An exported policy file that is not a jaxrace policy, is corrupt or is incompatible."""
+
+
+# --------------------------------------------------------------------------- numpy namespace
+
+
+class _FastNumpy:
+    """numpy, with faster `stack`, `clip` and `take_along_axis` for the tiny arrays of one car.
+
+    `build_observation` / `project` call these many times on 0-d to (K, 2) arrays, where
+    numpy's Python-level implementations cost 5-10 us each. The replacements give the same
+    values and dtypes (checked in tests/test_car_module.py); anything else is numpy itself.
+    """
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    @staticmethod
+    def stack(arrays, axis=0):
+        arrs = [np.asarray(a) for a in arrays]
+        shape = arrs[0].shape
+        if all(a.shape == shape for a in arrs):
+            if not shape:
+                return np.array(arrs)
+            if len(shape) == 1 and axis in (-1, 1):
+                return np.array(arrs).T
+            if axis == 0:
+                return np.array(arrs)
+        return np.stack(arrs, axis)
+
+    @staticmethod
+    def clip(a, lo, hi):
+        return np.minimum(np.maximum(a, lo), hi)
+
+    @staticmethod
+    def take_along_axis(arr, ind, axis):
+        if axis in (-1, arr.ndim - 1):
+            if arr.ndim == 1:
+                return arr[ind]
+            if arr.ndim == 2 and ind.shape == (arr.shape[0], 1):
+                return arr[np.arange(arr.shape[0])[:, None], ind]
+        return np.take_along_axis(arr, ind, axis)
+
+
+for _n in ("asarray", "arange", "where", "maximum", "minimum", "sqrt", "floor", "int32", "cos",
+           "sin", "arctan2", "isfinite", "concatenate", "reshape", "argmin", "broadcast_to"):
+    setattr(_FastNumpy, _n, staticmethod(getattr(np, _n)))
+FAST_NP = _FastNumpy()
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _finite_or_raise(x: np.ndarray, what: str) -> None:
+    if not np.isfinite(x).all():
+        bad = np.flatnonzero(~np.isfinite(np.ravel(x)))
+        raise ValueError(f"{what} contains non-finite values at {bad[:10].tolist()}: "
+                         f"{np.ravel(x)[bad[:10]].tolist()}")
+
+
+def _vec(x, n: int, what: str, out: np.ndarray | None = None) -> np.ndarray:
+    """x as a finite (n,) array (into `out` if given); ValueError otherwise."""
+    a = np.asarray(x, dtype=out.dtype if out is not None else np.float64)
+    if a.shape != (n,):
+        raise ValueError(f"{what} must have shape ({n},), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{what} must be finite, got {a.tolist()}")
+    if out is None:
+        return a
+    out[...] = a
+    return out
+
+
+def _slot_of(i: int) -> str:
+    for name, (a, b) in OL.SLOTS.items():
+        if a <= i < b:
+            return name
+    return "?"
+
+
+def scan_angles_ok(angle_min: float, angle_increment: float, tol: float = 0.01) -> bool:
+    """Whether a 1080-beam scan with these angles (rad) matches the layout within `tol` rad.
+
+    The layout's beam k points at -FOV/2 + k FOV/1079 (FOV = 4.7 rad, f1tenth_gym); the first
+    and the last beam may be off by at most `tol` (a Hokuyo UST-10LX's 1081-beam scan cut to its
+    first 1080 beams is off by 6 mrad).
+    """
+    n = OL.NUM_BEAMS_FULL
+    first = -OL.FOV / 2
+    last = OL.FOV / 2
+    a_last = angle_min + (n - 1) * angle_increment
+    return bool(abs(angle_min - first) <= tol and abs(a_last - last) <= tol)
+
+
+def resample_closed_np(xy, n: int) -> tuple[np.ndarray, float]:
+    """Resample a closed polyline (M, 2) (open form: last point != first) at n points evenly
+    spaced in arc length: (points (n, 2) m, lap length m).
+
+    numpy-only twin of `jaxrace.track.resample_closed` (periodic cubic spline through the input
+    points, knots at chord lengths, arc length refined on a 20x dense evaluation), so a raceline
+    CSV read on the car gives the env's line up to float rounding.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 4:
+        raise ValueError(f"resample_closed_np needs (M >= 4, 2) points, got {xy.shape}")
+    if n < 4:
+        raise ValueError(f"n must be >= 4, got {n}")
+    closed = np.concatenate([xy, xy[:1]])
+    seg = np.hypot(*np.diff(closed, axis=0).T)
+    if np.any(seg <= 0):
+        keep = np.append(seg > 1e-9, True)[:-1]
+        xy = xy[keep]
+        closed = np.concatenate([xy, xy[:1]])
+        seg = np.hypot(*np.diff(closed, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    spline = _PeriodicCubic(s, closed)
+    dense = np.linspace(0.0, s[-1], 20 * len(xy) + 1)
+    pts = spline(dense)
+    ds_dense = np.hypot(*np.diff(pts, axis=0).T)
+    s_true = np.concatenate([[0.0], np.cumsum(ds_dense)])
+    length = float(s_true[-1])
+    target = np.arange(n) * length / n
+    param = np.interp(target, s_true, dense)
+    return spline(param), length
+
+
+class _PeriodicCubic:
+    """C2 periodic cubic spline through (t_i, y_i), i = 0..M with y_M = y_0 (scipy's
+    CubicSpline(bc_type="periodic") in plain numpy)."""
+
+    def __init__(self, t: np.ndarray, y: np.ndarray):
+        self.t = t
+        self.y = y
+        m = len(t) - 1  # segments = unknown second derivatives (periodic)
+        h = np.diff(t)
+        d = np.diff(y, axis=0) / h[:, None]  # (m, 2) slopes
+        # h[i-1] M[i-1] + 2 (h[i-1] + h[i]) M[i] + h[i] M[i+1] = 6 (d[i] - d[i-1]), cyclic
+        hp = np.roll(h, 1)
+        rhs = 6.0 * (d - np.roll(d, 1, axis=0))
+        self.M = _solve_cyclic(hp, 2.0 * (hp + h), h, rhs)  # (m, 2)
+        self.h = h
+        self.m = m
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        t, y, h, M = self.t, self.y, self.h, self.M
+        i = np.clip(np.searchsorted(t, x, side="right") - 1, 0, self.m - 1)
+        M0, M1 = M[i], M[(i + 1) % self.m]
+        hi = h[i][:, None]
+        a = (t[i + 1] - x)[:, None]
+        b = (x - t[i])[:, None]
+        return (M0 * a**3 + M1 * b**3) / (6.0 * hi) + (y[i] / hi - M0 * hi / 6.0) * a + (
+            y[i + 1] / hi - M1 * hi / 6.0) * b
+
+
+def _solve_cyclic(lo, diag, up, rhs):
+    """Solve the cyclic tridiagonal system lo[i] x[i-1] + diag[i] x[i] + up[i] x[i+1] = rhs[i]
+    (indices mod m) by Sherman-Morrison around the Thomas algorithm; rhs (m, k)."""
+    m = len(diag)
+    gamma = -diag[0]
+    b = diag.astype(np.float64).copy()
+    b[0] -= gamma
+    b[-1] -= lo[0] * up[-1] / gamma
+    u = np.zeros((m, 1))
+    u[0], u[-1] = gamma, up[-1]
+    sol = _thomas(lo, b, up, np.concatenate([rhs, u], axis=1))
+    x, z = sol[:, :-1], sol[:, -1:]
+    fact = (x[0] + lo[0] * x[-1] / gamma) / (1.0 + z[0, 0] + lo[0] * z[-1, 0] / gamma)
+    return x - fact[None, :] * z
+
+
+def _thomas(lo, diag, up, rhs):
+    m = len(diag)
+    c = np.zeros(m)
+    d = np.zeros_like(rhs, dtype=np.float64)
+    c[0] = up[0] / diag[0]
+    d[0] = rhs[0] / diag[0]
+    for i in range(1, m):
+        den = diag[i] - lo[i] * c[i - 1]
+        c[i] = up[i] / den
+        d[i] = (rhs[i] - lo[i] * d[i - 1]) / den
+    for i in range(m - 2, -1, -1):
+        d[i] -= c[i] * d[i + 1]
+    return d
+
+
+# --------------------------------------------------------------------------- the policy
+
+
+def _act_fn(name: str):
+    if name == "relu":
+        return lambda x: np.maximum(x, 0.0, out=x)
+    if name == "tanh":
+        return lambda x: np.tanh(x, out=x)
+    if name == "elu":
+        return lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0.0))).astype(x.dtype)
+    if name == "silu":  # x sigmoid(x), overflow-free
+        return lambda x: (x * (0.5 + 0.5 * np.tanh(0.5 * x))).astype(x.dtype)
+    raise PolicyFormatError(f"unknown activation {name!r}; expected one of {ACTIVATIONS}")
+
+
+class Policy:
+    """The actor of an exported policy: observation (162,) -> command (steer rad, speed m/s).
+
+    Forward pass (float32, as the trainer): z = clip((obs - mean) / sqrt(var + eps), -c, c)
+    (if the run normalised observations), h = act(z W_0 + b_0) ... , u = h W_out + b_out, and
+    the deterministic action a = tanh(u) in [-1, 1] (both action distributions); then
+    steer = a0 steer_max, speed = speed_min + (a1 + 1) / 2 (speed_max - speed_min), clipped.
+    """
+
+    def __init__(self, arrays: dict[str, np.ndarray], meta: dict[str, Any]):
+        self.meta = meta
+        _check_meta(meta)
+        self.activation = meta["activation"]
+        self.action_dist = meta["action_dist"]
+        self._act = _act_fn(self.activation)
+        names = list(meta["layers"])
+        self.layers: list[tuple[np.ndarray, np.ndarray]] = []
+        width = OL.OBS_SIZE
+        for name in names:
+            try:
+                w = np.ascontiguousarray(arrays[f"{name}.kernel"], dtype=np.float32)
+                b = np.ascontiguousarray(arrays[f"{name}.bias"], dtype=np.float32)
+            except KeyError as e:
+                raise PolicyFormatError(f"policy file lacks array {e.args[0]!r}") from None
+            if w.ndim != 2 or w.shape[0] != width or b.shape != (w.shape[1],):
+                raise PolicyFormatError(f"layer {name}: kernel {w.shape} / bias {b.shape} do not "
+                                        f"chain from width {width}")
+            _finite_or_raise(w, f"layer {name} kernel")
+            _finite_or_raise(b, f"layer {name} bias")
+            self.layers.append((w, b))
+            width = w.shape[1]
+        if width != 2:
+            raise PolicyFormatError(f"the last layer has {width} outputs, expected 2")
+        norm = meta["obs_norm"]
+        self.norm_enabled = bool(norm["enabled"])
+        self.norm_eps = float(norm["eps"])
+        self.norm_clip = float(norm["clip"])
+        mean = np.asarray(arrays.get("obs_mean"), dtype=np.float32)
+        var = np.asarray(arrays.get("obs_var"), dtype=np.float32)
+        if mean.shape != (OL.OBS_SIZE,) or var.shape != (OL.OBS_SIZE,):
+            raise PolicyFormatError(f"obs_mean / obs_var must be ({OL.OBS_SIZE},), got "
+                                    f"{mean.shape} / {var.shape}")
+        _finite_or_raise(mean, "obs_mean")
+        if not (np.isfinite(var).all() and (var >= 0).all()):
+            raise PolicyFormatError("obs_var must be finite and >= 0")
+        self.obs_mean = mean
+        self.obs_var = var
+        self.obs_std = np.sqrt(var + np.float32(self.norm_eps))  # float32, as the trainer
+        ls = np.asarray(arrays.get("log_std", np.zeros(2)), dtype=np.float32)
+        if ls.shape != (2,):
+            raise PolicyFormatError(f"log_std must be (2,), got {ls.shape}")
+        self.log_std = ls
+        self.std = np.exp(np.clip(ls, LOG_STD_MIN, LOG_STD_MAX)).astype(np.float32)
+        a = meta["action"]
+        self.steer_max = float(a["steer_max"])
+        self.speed_min = float(a["speed_min"])
+        self.speed_max = float(a["speed_max"])
+        if not (self.steer_max > 0 and self.speed_max > self.speed_min):
+            raise PolicyFormatError(f"bad action scaling {a}")
+        rl = meta.get("raceline") or {}
+        xy = arrays.get("raceline_xy")
+        self.raceline_xy = None if xy is None else np.asarray(xy, dtype=np.float32)
+        self.raceline_length = rl.get("length")
+        self.track = rl.get("track")
+        # preallocated buffers of the single-observation path
+        self._z = np.empty(OL.OBS_SIZE, np.float32)
+        self._h = [np.empty(w.shape[1], np.float32) for w, _ in self.layers]
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Policy:
+        """Load an exported ``.npz`` policy; PolicyFormatError for a wrong or newer format."""
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"no policy file at {path}")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (zipfile.BadZipFile, ValueError, OSError) as e:
+            raise PolicyFormatError(f"{path} is not a jaxrace policy (.npz) file: {e}") from None
+        if "meta" not in arrays:
+            raise PolicyFormatError(f"{path} is not a jaxrace policy file (no 'meta' entry)")
+        try:
+            meta = json.loads(str(arrays.pop("meta")))
+        except json.JSONDecodeError as e:
+            raise PolicyFormatError(f"{path}: corrupt metadata: {e}") from None
+        try:
+            return cls(arrays, meta)
+        except PolicyFormatError as e:
+            raise PolicyFormatError(f"{path}: {e}") from None
+
+    # ------------------------------------------------------------------ acting
+    def act_normalized(self, obs, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Action(s) in [-1, 1], shape (..., 2), for raw observation(s) (..., 162).
+
+        rng=None: the deterministic (mean) action tanh(u). With a numpy Generator, a sample of
+        the policy's distribution: "gaussian" clip(tanh(u) + std n, -1, 1) (the env's clip),
+        "tanh" tanh(u + std n), n ~ N(0, 1). NaN/inf anywhere in obs raises ValueError.
+        """
+        x = np.asarray(obs)
+        if x.shape[-1:] != (OL.OBS_SIZE,):
+            raise ValueError(f"obs must have shape (..., {OL.OBS_SIZE}), got {x.shape}")
+        if x.ndim == 1:
+            if not math.isfinite(float(np.add.reduce(x, dtype=np.float64))):
+                self._raise_nonfinite(x)
+            u = self._forward1(x)
+        else:
+            if not np.isfinite(x).all():
+                self._raise_nonfinite(x)
+            u = self._forward(x)
+        if rng is None:
+            a = np.tanh(u)
+        else:
+            if not isinstance(rng, np.random.Generator):
+                raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng)}")
+            n = rng.standard_normal(u.shape).astype(np.float32)
+            if self.action_dist == "gaussian":
+                a = np.clip(np.tanh(u) + self.std * n, -1.0, 1.0)
+            else:
+                a = np.tanh(u + self.std * n)
+        if not np.isfinite(a).all():
+            raise ValueError("the policy produced a non-finite action (corrupt weights?)")
+        return a
+
+    def act(self, obs, rng: np.random.Generator | None = None) -> tuple[float, float]:
+        """(steering angle rad, speed m/s) for one observation (162,), clipped to the limits."""
+        x = np.asarray(obs)
+        if x.ndim != 1:
+            raise ValueError(f"act takes one observation ({OL.OBS_SIZE},); got {x.shape} (use "
+                             "act_normalized + command for batches)")
+        a = self.act_normalized(x, rng)
+        return self._command1(float(a[0]), float(a[1]))
+
+    def command(self, a) -> np.ndarray:
+        """Normalised action(s) (..., 2) -> [steer rad, speed m/s] (..., 2), as RaceEnv.map_action
+        (out-of-range values clipped to [-1, 1]; NaN raises ValueError)."""
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape[-1:] != (2,):
+            raise ValueError(f"actions must have shape (..., 2), got {a.shape}")
+        _finite_or_raise(a, "action")
+        a = np.clip(a, -1.0, 1.0)
+        steer = a[..., 0] * self.steer_max
+        speed = self.speed_min + 0.5 * (a[..., 1] + 1.0) * (self.speed_max - self.speed_min)
+        return np.stack([steer, speed], -1)
+
+    def _command1(self, a0: float, a1: float) -> tuple[float, float]:
+        a0 = min(max(a0, -1.0), 1.0)
+        a1 = min(max(a1, -1.0), 1.0)
+        steer = min(max(a0 * self.steer_max, -self.steer_max), self.steer_max)
+        speed = self.speed_min + 0.5 * (a1 + 1.0) * (self.speed_max - self.speed_min)
+        return steer, min(max(speed, self.speed_min), self.speed_max)
+
+    def _raise_nonfinite(self, x):
+        bad = np.argwhere(~np.isfinite(x))
+        idx = sorted({int(b[-1]) for b in bad})
+        slots = sorted({_slot_of(i) for i in idx})
+        raise ValueError(f"observation has NaN/inf at index {idx[:10]} (slots {slots}); refusing "
+                         "to act on it")
+
+    def _normalize(self, x):
+        if not self.norm_enabled:
+            return x.astype(np.float32)
+        z = (x.astype(np.float32) - self.obs_mean) / self.obs_std
+        return np.clip(z, -self.norm_clip, self.norm_clip)
+
+    def _forward(self, x) -> np.ndarray:
+        h = self._normalize(x)
+        for k, (w, b) in enumerate(self.layers):
+            h = h @ w + b
+            if k < len(self.layers) - 1:
+                h = self._act(h)
+        return h
+
+    def _forward1(self, x) -> np.ndarray:
+        z = self._z
+        if x.dtype != np.float32:
+            x = x.astype(np.float32)
+        if self.norm_enabled:
+            np.subtract(x, self.obs_mean, out=z)
+            np.divide(z, self.obs_std, out=z)
+            np.minimum(np.maximum(z, -self.norm_clip, out=z), self.norm_clip, out=z)
+        else:
+            z[...] = x
+        h = z
+        last = len(self.layers) - 1
+        for k, (w, b) in enumerate(self.layers):
+            out = self._h[k]
+            np.dot(h, w, out=out)
+            np.add(out, b, out=out)
+            if k < last:
+                r = self._act(out)
+                if r is not out:
+                    out[...] = r
+            h = out
+        return h.copy()
+
+
+def _check_meta(meta: dict) -> None:
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise PolicyFormatError(f"not a {FORMAT_NAME} file (format = "
+                                f"{meta.get('format') if isinstance(meta, dict) else meta!r})")
+    v = meta.get("format_version")
+    if not isinstance(v, int):
+        raise PolicyFormatError(f"format_version must be an integer, got {v!r}")
+    if v > FORMAT_VERSION:
+        raise PolicyFormatError(f"format_version {v} is newer than this jaxrace reads "
+                                f"({FORMAT_VERSION}): update jaxrace on the car")
+    if v != FORMAT_VERSION:
+        raise PolicyFormatError(f"format_version {v} is not supported (this jaxrace reads "
+                                f"{FORMAT_VERSION}): re-export the policy")
+    lay = meta.get("obs_layout")
+    if not isinstance(lay, dict):
+        raise PolicyFormatError("missing obs_layout")
+    if lay.get("obs_version") != OL.OBS_VERSION:
+        raise PolicyFormatError(f"the policy was trained on observation layout version "
+                                f"{lay.get('obs_version')}, this jaxrace builds version "
+                                f"{OL.OBS_VERSION}: its inputs would not match")
+    want = OL.layout_dict()
+    diff = {k: (lay.get(k), want[k]) for k in want if lay.get(k) != want[k]}
+    if diff:
+        raise PolicyFormatError(f"observation layout parameters differ (file, here): {diff}")
+    for k in ("activation", "action_dist", "layers", "obs_norm", "action"):
+        if k not in meta:
+            raise PolicyFormatError(f"metadata lacks {k!r}")
+    if meta["activation"] not in ACTIVATIONS:
+        raise PolicyFormatError(f"unknown activation {meta['activation']!r}")
+    if meta["action_dist"] not in ACTION_DISTS:
+        raise PolicyFormatError(f"unknown action_dist {meta['action_dist']!r}")
+
+
+# --------------------------------------------------------------------------- observations
+
+
+class ObservationBuilder:
+    """The JAX env's (162,) observation from what the car measures (numpy only).
+
+    Raceline: `line_xy` (N, 2) m, evenly spaced by length / N, closed; `length` m. Use the
+    exported line (`from_policy`, exactly the env's float32 points) or a raceline CSV
+    (`from_raceline_csv`, resampled like the env).
+
+    Projection (s, lateral error) of each car: a search over `window` points either side of its
+    last index (the env's window, 24), falling back to all N points on the first call, after
+    `reset`, when a car reappears, or when the best point lies on the window's edge.
+
+    Race gap (opponent's lead along the raceline, m, slot 161): on the first call with an
+    opponent it is the wrapped arc-length difference s_opp - s_ego in [-L/2, L/2); after that it
+    is unwrapped over time like the env's race_pos: gap += w(ds_opp) - w(ds_ego), w wrapping each
+    car's arc-length change to [-L/2, L/2) (so a car crossing the start line or one lapping
+    the other is counted right; cars must move less than L/2 between calls). It restarts when
+    the opponent is lost (opp_pose None) or on `reset(race_gap=...)`.
+
+    dtype float32 (default) mirrors the env's arithmetic; the result is always float32.
+    """
+
+    def __init__(self, line_xy, length: float, *, window: int = 24,
+                 angle_min: float | None = None, angle_increment: float | None = None,
+                 angle_tol: float = 0.01, dtype=np.float32, xp=None):
+        line = np.asarray(line_xy)
+        if line.ndim != 2 or line.shape[1] != 2 or line.shape[0] < 8:
+            raise ValueError(f"line_xy must be (N >= 8, 2), got {line.shape}")
+        _finite_or_raise(line, "line_xy")
+        if not (math.isfinite(length) and length > 0):
+            raise ValueError(f"length must be a positive number (m), got {length}")
+        if not isinstance(window, int) or window < 1 or 2 * window + 1 > line.shape[0]:
+            raise ValueError(f"window must be an int in [1, (N-1)/2], got {window}")
+        self.dtype = np.dtype(dtype)
+        self.line_xy = line.astype(self.dtype)
+        self.length = self.dtype.type(length)
+        self.num_points = line.shape[0]
+        self.window = window
+        self.angle_tol = float(angle_tol)
+        self.xp = FAST_NP if xp is None else xp
+        self._checked_angles: tuple[float, float] | None = None
+        if angle_min is not None or angle_increment is not None:
+            self.check_scan_angles(angle_min, angle_increment)
+        f = self.dtype
+        self._ego_pose = np.zeros(3, f)
+        self._ego_vel = np.zeros(3, f)
+        self._opp_pose = np.zeros(3, f)
+        self._opp_vel = np.zeros(3, f)
+        self._prev = np.zeros(2, f)
+        self._xy2 = np.zeros((2, 2), f)
+        self._xy1 = np.zeros((1, 2), f)
+        self._one = f.type(1.0)
+        self._zero = f.type(0.0)
+        self.reset()
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_policy(cls, policy: Policy, **kw) -> ObservationBuilder:
+        """The builder on the raceline stored in an exported policy (the env's exact points)."""
+        if policy.raceline_xy is None or policy.raceline_length is None:
+            raise ValueError("this policy file has no raceline; use from_raceline_csv")
+        return cls(policy.raceline_xy, float(policy.raceline_length), **kw)
+
+    @classmethod
+    def from_raceline_csv(cls, path, num_points: int = 1024, **kw) -> ObservationBuilder:
+        """The builder on a TUM raceline CSV (`s; x; y; psi; kappa; vx; ax`), resampled to
+        num_points evenly in arc length like `jaxrace.track.load_track` (1024 by default)."""
+        from jaxrace.trackio import read_raceline_csv
+
+        race = read_raceline_csv(path)
+        pts, length = resample_closed_np(race[:, 1:3], num_points)
+        return cls(pts.astype(np.float32), float(np.float32(length)), **kw)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, race_gap: float | None = None) -> None:
+        """Forget the projection indices and the race gap (new episode / relocalisation).
+
+        race_gap: m, seeds the unwrapped gap instead of the wrapped difference (e.g. the known
+        grid offset when the cars start more than L/2 apart)."""
+        self._idx = [None, None]  # last raceline index of ego, opponent
+        self._s_prev = [None, None]
+        self._gap = None if race_gap is None else float(race_gap)
+        self._gap_seeded = race_gap is not None
+        self.s_ego = self.lat_ego = self.s_opp = self.lat_opp = float("nan")
+        self.race_gap = 0.0
+
+    def check_scan_angles(self, angle_min, angle_increment) -> None:
+        """ValueError unless the scan's angles (rad) match the layout (see scan_angles_ok)."""
+        if angle_min is None or angle_increment is None:
+            raise ValueError("give both angle_min and angle_increment (rad)")
+        am, ai = float(angle_min), float(angle_increment)
+        if self._checked_angles == (am, ai):
+            return
+        if not scan_angles_ok(am, ai, self.angle_tol):
+            n = OL.NUM_BEAMS_FULL
+            raise ValueError(
+                f"scan angles do not match the observation layout: angle_min {am:.5f}, "
+                f"angle_increment {ai:.7f} (beams {am:.4f}..{am + (n - 1) * ai:.4f} rad); "
+                f"expected {n} beams over [{-OL.FOV / 2:.4f}, {OL.FOV / 2:.4f}] rad (+- "
+                f"{self.angle_tol} rad)")
+        self._checked_angles = (am, ai)
+
+    # ------------------------------------------------------------------ projection
+    def project(self, xy: np.ndarray, cars: Sequence[int]):
+        """(s, lat) arrays (K,) of the points xy (K, 2) for cars (0 ego, 1 opponent), updating
+        each car's last index (windowed search with a global fallback)."""
+        xp = self.xp
+        n = self.num_points
+        w = self.window
+        idx = [self._idx[c] for c in cars]
+        if all(i is not None for i in idx):
+            center = np.asarray(idx)
+            s, lat, i = project(xp, self.line_xy, self.length, xy, center, w)
+            off = (i - center + w) % n
+            edge = (off == 0) | (off == 2 * w)
+            if edge.any():
+                sg, latg, ig = project(xp, self.line_xy, self.length, xy)
+                s, lat, i = (np.where(edge, sg, s), np.where(edge, latg, lat),
+                             np.where(edge, ig, i))
+        else:
+            s, lat, i = project(xp, self.line_xy, self.length, xy)
+        for k, c in enumerate(cars):
+            self._idx[c] = int(i[k])
+        return s, lat
+
+    def _wrap_l(self, d: float) -> float:
+        L = float(self.length)
+        return (d + 0.5 * L) % L - 0.5 * L
+
+    # ------------------------------------------------------------------ build
+    def build(self, scan, ego_pose, ego_vel, prev_action=(0.0, 0.0), opp_pose=None, opp_vel=None,
+              *, angle_min: float | None = None, angle_increment: float | None = None
+              ) -> np.ndarray:
+        """The (162,) float32 observation.
+
+        scan: (1080,) ranges (m) over the layout's 4.7 rad (inf/NaN/0 = no return); its
+        angle_min / angle_increment (rad) are checked when given (or once at construction).
+        ego_pose: [x, y, yaw] (m, m, rad); ego_vel: [vx, vy, yaw rate] body frame (m/s, rad/s).
+        prev_action: the last command sent [steer rad, speed m/s] (the env starts at [0, 0]).
+        opp_pose / opp_vel: the opponent estimate, the same quantities in its own body frame,
+        or None (no opponent: its slots are 0). Non-finite odometry / estimates raise ValueError.
+        """
+        if angle_min is not None or angle_increment is not None:
+            self.check_scan_angles(angle_min, angle_increment)
+        r = np.asarray(scan)
+        if r.shape != (OL.NUM_BEAMS_FULL,):
+            raise ValueError(f"scan must have {OL.NUM_BEAMS_FULL} ranges (m), got shape "
+                             f"{r.shape}")
+        r = r[:: OL.BEAM_STRIDE]
+        if r.dtype != self.dtype:
+            r = r.astype(self.dtype)
+        ego_pose = _vec(ego_pose, 3, "ego_pose [x, y, yaw]", self._ego_pose)
+        ego_vel = _vec(ego_vel, 3, "ego_vel [vx, vy, yaw_rate]", self._ego_vel)
+        prev = _vec(prev_action, 2, "prev_action [steer, speed]", self._prev)
+        has_opp = opp_pose is not None
+        if has_opp:
+            opp_pose = _vec(opp_pose, 3, "opp_pose [x, y, yaw]", self._opp_pose)
+            if opp_vel is None:
+                raise ValueError("opp_vel is needed with opp_pose ([vx, vy, yaw_rate] in the "
+                                 "opponent's body frame; zeros if unknown)")
+            opp_vel = _vec(opp_vel, 3, "opp_vel [vx, vy, yaw_rate]", self._opp_vel)
+            xy = self._xy2
+            xy[0] = ego_pose[:2]
+            xy[1] = opp_pose[:2]
+            s, lat = self.project(xy, (0, 1))
+            s_ego, lat_ego, s_opp = s[0], lat[0], s[1]
+            self.s_opp, self.lat_opp = float(s[1]), float(lat[1])
+        else:
+            xy = self._xy1
+            xy[0] = ego_pose[:2]
+            s, lat = self.project(xy, (0,))
+            s_ego, lat_ego = s[0], lat[0]
+            self._idx[1] = self._s_prev[1] = None
+            if not self._gap_seeded:
+                self._gap = None
+            opp_pose, opp_vel, s_opp = ego_pose, ego_vel, s_ego
+            self.s_opp = self.lat_opp = float("nan")
+        self.s_ego, self.lat_ego = float(s_ego), float(lat_ego)
+        gap = self._update_gap(self.s_ego, self.s_opp if has_opp else None)
+        obs = build_observation(
+            self.xp, r, ego_pose, ego_vel, opp_pose, opp_vel,
+            self._one if has_opp else self._zero, self.line_xy, self.length, s_ego, lat_ego,
+            s_opp, self.dtype.type(gap), prev)
+        return obs.astype(np.float32, copy=False)
+
+    def _update_gap(self, s_ego: float, s_opp: float | None) -> float:
+        se_prev, so_prev = self._s_prev
+        self._s_prev[0] = s_ego
+        if s_opp is None:
+            self.race_gap = 0.0
+            return 0.0
+        self._s_prev[1] = s_opp
+        if self._gap is None:
+            self._gap = self._wrap_l(s_opp - s_ego)
+        elif se_prev is not None and so_prev is not None:
+            self._gap += self._wrap_l(s_opp - so_prev) - self._wrap_l(s_ego - se_prev)
+        # else: a seeded gap on its first use is kept as given
+        self._gap_seeded = False
+        self.race_gap = self._gap
+        return self._gap
+
+
+# --------------------------------------------------------------------------- driver
+
+
+class Driver:
+    """Policy + ObservationBuilder + the previous command: one call per scan on the car."""
+
+    def __init__(self, policy: Policy, builder: ObservationBuilder | None = None):
+        self.policy = policy
+        self.builder = builder if builder is not None else ObservationBuilder.from_policy(policy)
+        self.prev = (0.0, 0.0)
+        self.last_obs: np.ndarray | None = None
+
+    def reset(self, race_gap: float | None = None) -> None:
+        """New run: previous command [0, 0] (as the env's reset) and a fresh builder state."""
+        self.prev = (0.0, 0.0)
+        self.builder.reset(race_gap)
+
+    def step(self, scan, ego_pose, ego_vel, opp_pose=None, opp_vel=None, *,
+             angle_min: float | None = None, angle_increment: float | None = None,
+             rng: np.random.Generator | None = None) -> tuple[float, float]:
+        """(steer rad, speed m/s) for the current measurements (see ObservationBuilder.build)."""
+        obs = self.builder.build(scan, ego_pose, ego_vel, self.prev, opp_pose, opp_vel,
+                                 angle_min=angle_min, angle_increment=angle_increment)
+        self.last_obs = obs
+        cmd = self.policy.act(obs, rng)
+        self.prev = cmd
+        return cmd

@@ -1,0 +1,674 @@
+"""Pure-JAX self-play PPO for RaceEnv (PureJaxRL-style `make_train`, fully jittable).
+
+    train = make_train(cfg)                     # cfg: jaxrace.config.Config
+    state, metrics = jax.jit(train)(key)        # metrics: dict of (num_updates,) arrays
+    # a sweep: one program over seeds x hyperparameters
+    state, metrics = jax.jit(jax.vmap(train))(keys, hparams_batch)
+
+    ppo = PPO(cfg)                               # the pieces, for a host loop with checkpoints
+    state = jax.jit(ppo.init)(key)
+    state, metrics = jax.jit(ppo.train_chunk, static_argnums=1)(state, 10)
+
+One update = a rollout of `num_steps` control steps of every env (lax.scan over the vmapped env),
+GAE, then `update_epochs` passes over `num_minibatches` shuffled minibatches with the clipped
+PPO objective, a clipped value loss, an entropy bonus, global-norm gradient clipping and Adam
+(learning rate traced, optionally annealed linearly to 0).
+
+Self-play batching. Each env's cars are split into learner rows and opponent rows. Envs are laid
+out (per device) as [scripted | pool | self-play] (counts from Config.env_split). Car 0 of every
+env is a learner; the other cars are learners only in self-play envs, where the same policy
+drives them. In scripted envs they drive pure pursuit at a per-episode speed; in pool envs they
+replay a past snapshot (ring buffer of params + normaliser in the train state, one slot drawn
+per env and episode). The learner rows of a step are gathered (statically) into R rows
+(car 0 of all N envs, then the other cars of the self-play envs), so both cars' transitions of
+self-play envs train the policy and no opponent data is discarded or mixed up in GAE.
+
+GAE and the env's next-step auto-reset. For a learner row at step t with next obs o_{t+1}:
+    delta_t = r_t + gamma V(o_{t+1}) (1 - terminated_t) - V(o_t)
+    A_t     = valid_t * (delta_t + gamma lambda (1 - done_t) A_{t+1})
+terminated_t is this car's crash (no bootstrap). An episode ended by the time limit or by the
+*other* car's crash has done=True but terminated=False, so it bootstraps from V of the final
+obs -- which is exactly o_{t+1}: the done step returns the final obs and the next (invalid) step
+acts on it. The invalid reset step (info["valid"]=False) gets A=0, weight 0 in every loss term,
+and the (1 - done) factor cuts the recursion there.
+
+Observation normalisation: running mean/var (Chan's parallel merge) of every car's raw obs,
+kept in the train state (`obs_norm`, exported with the policy). A rollout uses the stats at its
+start, stores the normalised obs it acted on (so the first epoch's ratio is exactly 1) and the
+stats are updated after the PPO epochs.
+
+Data parallelism (Config.num_devices = D > 1). The env batch is split over a 1-D
+`jax.sharding.Mesh` axis "data" with `jax.shard_map`: env state and per-env opponent data are
+sharded, params / optimizer state / normaliser / key replicated. Each device simulates its
+N / D envs (keys folded with the device index), computes local gradients, and they are summed
+with `lax.psum` (losses are normalised by the global weight count, so the result is the gradient
+of the global-batch loss); advantage and observation statistics are also global (psum).
+Multi-host: call `jax.distributed.initialize()` (coordinator address, process count and id, or
+the cluster's auto-detection) in every process before anything touches JAX; `jax.devices()` then
+lists all hosts' devices, `PPO` builds the mesh over the first `num_devices` of them, and the
+train state is created directly sharded by `jax.jit(ppo.init)` (out specs from shard_map), so
+no host ever holds the global env batch. Every process must run the same program.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from jaxrace import drivers
+from jaxrace import obs_layout as OL
+from jaxrace.config import Config, HyperParams
+from jaxrace.env import EnvConfig, EnvParams, RaceEnv
+from jaxrace.networks import ActorCritic, make_dist
+from jaxrace.wrappers import VecEnv
+
+__all__ = ["PPO", "TrainState", "RunningStats", "OpponentState", "Transition", "make_train",
+           "compute_gae", "make_evaluate", "AXIS"]
+
+AXIS = "data"
+_NORM_EPS = 1e-4
+
+
+# ------------------------------------------------------------------------------------- state
+
+
+@struct.dataclass
+class RunningStats:
+    """Running mean / variance of observations (population variance) and their count."""
+
+    mean: jax.Array  # (D,)
+    var: jax.Array  # (D,)
+    count: jax.Array  # ()
+
+    @classmethod
+    def create(cls, dim: int = OL.OBS_SIZE) -> RunningStats:
+        return cls(jnp.zeros((dim,), jnp.float32), jnp.ones((dim,), jnp.float32),
+                   jnp.asarray(1e-4, jnp.float32))
+
+    def normalize(self, x, clip: float):
+        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + _NORM_EPS), -clip, clip)
+
+    def merge(self, b_mean, b_var, b_count) -> RunningStats:
+        """Chan et al.'s parallel update with a batch of moments."""
+        tot = self.count + b_count
+        delta = b_mean - self.mean
+        mean = self.mean + delta * (b_count / tot)
+        m2 = self.var * self.count + b_var * b_count + delta**2 * (self.count * b_count / tot)
+        return RunningStats(mean, m2 / tot, tot)
+
+
+@struct.dataclass
+class OpponentState:
+    """Opponent data: snapshot pool (replicated) and per-env choices (sharded with the envs)."""
+
+    pool_params: Any  # params with a leading pool_size axis, or None
+    pool_norm: Any  # RunningStats with a leading pool_size axis, or None
+    pool_count: jax.Array  # () int32 snapshots written so far
+    pool_idx: jax.Array  # (n_pool,) int32 slot each pool env replays this episode
+    speed: jax.Array  # (n_scripted,) m/s target speed of each scripted env this episode
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a run needs to continue bit-for-bit (what checkpoints store)."""
+
+    params: Any
+    opt_state: Any
+    obs_norm: RunningStats
+    env_state: Any  # batched EnvState (its last_obs is the current raw observation)
+    opp: OpponentState
+    key: jax.Array  # (2,) uint32
+    update: jax.Array  # () int32 updates done
+    hparams: HyperParams
+
+
+class Transition(NamedTuple):
+    """Learner rows of a rollout, each (T, R, ...)."""
+
+    obs: jax.Array  # normalised obs the policy acted on
+    raw_action: jax.Array  # (.., 2) raw sample (pre-tanh for the tanh distribution)
+    logp: jax.Array
+    value: jax.Array
+    reward: jax.Array  # scaled by Config.reward_scale
+    done: jax.Array  # env episode ended at this step
+    terminated: jax.Array  # this car crashed at this step (no bootstrap)
+    valid: jax.Array  # False on the auto-reset step (dropped)
+
+
+# ------------------------------------------------------------------------------------- GAE
+
+
+def compute_gae(reward, value, last_value, done, terminated, valid, gamma, lam):
+    """Advantages and value targets (T, R) under the env's next-step auto-reset.
+
+    reward, value, done, terminated, valid: (T, R); last_value: (R,) = V(obs after the last step).
+    Bootstraps on truncation (done & ~terminated) from V(next obs), not on a crash, zeroes the
+    invalid reset steps and cuts the recursion after done. See the module docstring.
+    """
+    f = jnp.float32
+    next_value = jnp.concatenate([value[1:], last_value[None]], axis=0)
+    delta = reward + gamma * next_value * (1.0 - terminated.astype(f)) - value
+    notdone = 1.0 - done.astype(f)
+    vmask = valid.astype(f)
+
+    def body(acc, x):
+        d, nd, vm = x
+        acc = (d + gamma * lam * nd * acc) * vm
+        return acc, acc
+
+    _, adv = jax.lax.scan(body, jnp.zeros_like(last_value), (delta, notdone, vmask),
+                          reverse=True)
+    return adv, adv + value
+
+
+# ------------------------------------------------------------------------------------- PPO
+
+
+class PPO:
+    """The trainer's pure functions for one Config (see the module docstring).
+
+    tracks: a TrackSet to train on (default: load Config.track). All public methods are pure and
+    jittable; with num_devices > 1 they are shard_map-wrapped over `self.mesh`.
+    """
+
+    def __init__(self, config: Config, tracks=None):
+        if not isinstance(config, Config):
+            raise TypeError(f"config must be a jaxrace.config.Config, got {type(config)}")
+        self.cfg = cfg = config
+        if tracks is None:
+            from jaxrace.track import load_trackset
+
+            tracks, _ = load_trackset(list(cfg.track))
+        self.tracks = tracks
+        self.env = RaceEnv(EnvConfig(num_agents=cfg.num_agents, substeps=cfg.substeps,
+                                     lidar_iterations=cfg.lidar_iterations))
+        self.n = cfg.envs_per_device
+        self.n_pp, self.n_pool, self.n_self = cfg.env_split()
+        self.A = cfg.num_agents
+        self.R = cfg.learner_rows
+        swap = np.full((self.n,), cfg.start_swap_prob, np.float32)
+        swap[: self.n_pp] = cfg.pursuit_swap_prob
+        per_env_swap = bool(np.any(swap != swap[0]))
+        self.base_params = self.env.default_params(
+            tracks, max_time=float(cfg.max_time), speed_max=float(cfg.speed_max),
+            start_gap=tuple(float(g) for g in cfg.start_gap),
+            start_swap_prob=jnp.asarray(swap) if per_env_swap else float(swap[0]))
+        axes = None
+        if per_env_swap:
+            axes = jax.tree.map(lambda _: None, self.base_params)
+            axes = axes.replace(start_swap_prob=0)
+        self._driver_params = self.base_params.replace(start_swap_prob=0.0)
+        self.venv = VecEnv(self.env, self.n, params_axes=axes)
+        self.net = ActorCritic(action_dim=2, hidden=tuple(cfg.hidden), activation=cfg.activation,
+                               init_log_std=float(cfg.init_log_std))
+        self.batch_rows = cfg.num_steps * self.R  # per device
+        self.mb_size = self.batch_rows // cfg.num_minibatches
+        if self.mb_size < 1:
+            raise ValueError(f"minibatch size is 0: {self.batch_rows} learner rows per device "
+                             f"for {cfg.num_minibatches} minibatches")
+        total_steps = cfg.num_updates * cfg.update_epochs * cfg.num_minibatches
+
+        def frac(count):  # unit-LR schedule; the traced lr multiplies it
+            if not cfg.anneal_lr:
+                return jnp.ones((), jnp.float32)
+            return jnp.clip(1.0 - count / total_steps, 0.0, 1.0)
+
+        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                              optax.scale_by_adam(eps=cfg.adam_eps),
+                              optax.scale_by_schedule(frac))
+        self.sharded = cfg.num_devices > 1
+        self.mesh = None
+        if self.sharded:
+            devs = jax.devices()
+            if len(devs) < cfg.num_devices:
+                raise ValueError(f"num_devices={cfg.num_devices} but only {len(devs)} JAX "
+                                 f"devices exist (on CPU set XLA_FLAGS="
+                                 f"--xla_force_host_platform_device_count=N)")
+            self.mesh = Mesh(np.asarray(devs[: cfg.num_devices]), (AXIS,))
+        self.specs = self._state_specs()
+        if self.sharded:
+            self.init = self._shard(self._init_local, (P(), P()), self.specs)
+            self.update = self._shard(self._update_local, (self.specs,), (self.specs, P()))
+        else:
+            self.init = self._init_local
+            self.update = self._update_local
+
+    # ------------------------------------------------------------------ helpers
+    def _shard(self, fn, in_specs, out_specs):
+        return jax.shard_map(fn, mesh=self.mesh, in_specs=in_specs, out_specs=out_specs,
+                             check_vma=False)
+
+    def _psum(self, x):
+        return jax.lax.psum(x, AXIS) if self.sharded else x
+
+    def _local_key(self, key):
+        if self.sharded:
+            return jax.random.fold_in(key, jax.lax.axis_index(AXIS))
+        return key
+
+    def env_params(self, hp: HyperParams) -> EnvParams:
+        return self.base_params.replace(rewards=hp.rewards)
+
+    def rows(self, x):
+        """(N, A, ...) per-car data -> (R, ...) learner rows."""
+        parts = [x[:, 0]]
+        off = self.n_pp + self.n_pool
+        if self.n_self:
+            parts += [x[off:, j] for j in range(1, self.A)]
+        return jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
+
+    def normalize(self, stats: RunningStats, obs):
+        if not self.cfg.norm_obs:
+            return obs
+        return stats.normalize(obs, self.cfg.obs_clip)
+
+    def policy(self, params, stats, obs):
+        """(distribution, value) for raw obs (..., 162)."""
+        mean_pre, log_std, value = self.net.apply(params, self.normalize(stats, obs))
+        return make_dist(self.cfg.action_dist, mean_pre, log_std), value
+
+    def act_deterministic(self, params, stats, obs):
+        """Deterministic actions (..., 2) in [-1, 1] for raw obs (evaluation / export)."""
+        return self.policy(params, stats, obs)[0].mode()
+
+    # ------------------------------------------------------------------ init
+    def _init_local(self, key, hparams: HyperParams | None = None) -> TrainState:
+        cfg = self.cfg
+        hp = HyperParams.from_config(cfg) if hparams is None else hparams
+        k_net, k_env, k_opp, k_state = jax.random.split(key, 4)
+        params = self.net.init(k_net, jnp.zeros((1, OL.OBS_SIZE), jnp.float32))
+        opt_state = self.tx.init(params)
+        _, env_state = self.venv.reset(self._local_key(k_env), self.env_params(hp))
+        k_idx, k_speed = jax.random.split(self._local_key(k_opp))
+        pool_params = pool_norm = None
+        if self.n_pool:
+            stack = lambda t: jax.tree.map(  # noqa: E731
+                lambda x: jnp.broadcast_to(x, (cfg.pool_size,) + x.shape), t)
+            pool_params = stack(params)
+            pool_norm = stack(RunningStats.create())
+        lo, hi = cfg.opp_speed
+        opp = OpponentState(
+            pool_params=pool_params, pool_norm=pool_norm, pool_count=jnp.ones((), jnp.int32),
+            pool_idx=jnp.zeros((self.n_pool,), jnp.int32),
+            speed=jax.random.uniform(k_speed, (self.n_pp,), minval=lo, maxval=hi))
+        return TrainState(params=params, opt_state=opt_state, obs_norm=RunningStats.create(),
+                          env_state=env_state, opp=opp, key=k_state,
+                          update=jnp.zeros((), jnp.int32), hparams=hp)
+
+    def _state_specs(self):
+        abstract = jax.eval_shape(lambda k: self._init_local(k), jax.random.PRNGKey(0))
+        rep = lambda t: jax.tree.map(lambda _: P(), t)  # noqa: E731
+        shard = lambda t: jax.tree.map(lambda _: P(AXIS), t)  # noqa: E731
+        o = abstract.opp
+        return TrainState(
+            params=rep(abstract.params), opt_state=rep(abstract.opt_state),
+            obs_norm=rep(abstract.obs_norm), env_state=shard(abstract.env_state),
+            opp=OpponentState(pool_params=rep(o.pool_params), pool_norm=rep(o.pool_norm),
+                              pool_count=P(), pool_idx=P(AXIS), speed=P(AXIS)),
+            key=P(), update=P(), hparams=rep(abstract.hparams))
+
+    def state_shardings(self):
+        """NamedShardings of a TrainState (None when not sharded), e.g. to device_put a loaded one."""
+        if not self.sharded:
+            return None
+        return jax.tree.map(lambda s: NamedSharding(self.mesh, s), self.specs,
+                            is_leaf=lambda x: isinstance(x, P))
+
+    # ------------------------------------------------------------------ rollout
+    def _opponent_actions(self, ts: TrainState, env_state, obs, opp: OpponentState, act, key):
+        cfg = self.cfg
+        if self.n_pp:
+            st = jax.tree.map(lambda x: x[: self.n_pp], env_state)
+            pp = jax.vmap(drivers.pure_pursuit, (0, None, None, 0))(
+                st, self._driver_params, cfg.opp_lookahead, opp.speed)
+            act = act.at[: self.n_pp, 1:].set(pp[:, 1:])
+        if self.n_pool:
+            lo, hi = self.n_pp, self.n_pp + self.n_pool
+            o = obs[lo:hi, 1:]  # (n_pool, A-1, 162)
+
+            def slot(p, nm):
+                d, _ = self.policy(p, nm, o)
+                return d.mean, d.std
+
+            means, stds = jax.vmap(slot)(opp.pool_params, opp.pool_norm)  # (S, n_pool, A-1, 2)
+            j = jnp.arange(self.n_pool)
+            mean, std = means[opp.pool_idx, j], stds[opp.pool_idx, j]
+            raw = mean + std * jax.random.normal(key, mean.shape)
+            a = jnp.tanh(raw) if cfg.action_dist == "tanh" else raw
+            act = act.at[lo:hi, 1:].set(a)
+        return act
+
+    def _resample_opponents(self, opp: OpponentState, done, key):
+        k1, k2 = jax.random.split(key)
+        if self.n_pp:
+            lo, hi = self.cfg.opp_speed
+            new = jax.random.uniform(k1, (self.n_pp,), minval=lo, maxval=hi)
+            opp = opp.replace(speed=jnp.where(done[: self.n_pp], new, opp.speed))
+        if self.n_pool:
+            filled = jnp.minimum(opp.pool_count, self.cfg.pool_size)
+            new = jax.random.randint(k2, (self.n_pool,), 0, filled)
+            d = done[self.n_pp: self.n_pp + self.n_pool]
+            opp = opp.replace(pool_idx=jnp.where(d, new, opp.pool_idx))
+        return opp
+
+    def _episode_sums(self, info, done, env_state):
+        """Sums over the episodes of car 0 that ended at this step (metrics of one update)."""
+        f = jnp.float32
+        d = done.astype(f)
+        term = info["terminated"]
+        lap_t = info["lap_time"][:, 0]
+        has_lap = (lap_t > 0).astype(f) * d
+        ahead = (env_state.lead[:, 0] & ~term[:, 0]).astype(f) * d
+        out = {
+            "episodes": d.sum(),
+            "return": (info["episode_return"][:, 0] * d).sum(),
+            "length": (info["episode_length"].astype(f) * d).sum(),
+            "laps": (info["laps"][:, 0].astype(f) * d).sum(),
+            "overtakes": (info["overtakes"][:, 0].astype(f) * d).sum(),
+            "crash": (term[:, 0].astype(f) * d).sum(),
+            "collisions": (term.any(-1).astype(f) * d).sum(),
+            "car_collisions": (info["car_collision"].any(-1).astype(f) * d).sum(),
+            "ahead": ahead.sum(),
+            "lap_time_sum": (lap_t * has_lap).sum(),
+            "lap_time_n": has_lap.sum(),
+        }
+        if self.n_pp:
+            dp = d[: self.n_pp]
+            out["pp_episodes"] = dp.sum()
+            out["pp_ahead"] = ahead[: self.n_pp].sum()
+            out["pp_collisions"] = (term[: self.n_pp].any(-1).astype(f) * dp).sum()
+        return out
+
+    def _rollout(self, ts: TrainState, key):
+        cfg = self.cfg
+        hp = ts.hparams
+        env_params = self.env_params(hp)
+        norm = ts.obs_norm
+
+        def step(carry, k):
+            env_state, opp, s1, s2 = carry
+            k_act, k_env, k_opp, k_res = jax.random.split(k, 4)
+            obs = env_state.last_obs  # (N, A, 162) raw
+            nobs = self.normalize(norm, obs)
+            mean_pre, log_std, value = self.net.apply(ts.params, nobs)
+            dist = make_dist(cfg.action_dist, mean_pre, log_std)
+            raw = dist.sample(k_act)
+            logp = dist.log_prob(raw)
+            act = self._opponent_actions(ts, env_state, obs, opp, dist.to_env(raw), k_opp)
+            _, env_state2, rew, done, info = self.venv.step(k_env, env_state, act, env_params)
+            opp = self._resample_opponents(opp, done, k_res)
+            per_car = lambda x: jnp.broadcast_to(x[:, None], (self.n, self.A))  # noqa: E731
+            tr = Transition(
+                obs=self.rows(nobs), raw_action=self.rows(raw), logp=self.rows(logp),
+                value=self.rows(value), reward=self.rows(rew) * cfg.reward_scale,
+                done=self.rows(per_car(done)), terminated=self.rows(info["terminated"]),
+                valid=self.rows(per_car(info["valid"])))
+            dev = obs - norm.mean
+            s1 = s1 + dev.sum((0, 1))
+            s2 = s2 + (dev * dev).sum((0, 1))
+            return (env_state2, opp, s1, s2), (tr, self._episode_sums(info, done, env_state2))
+
+        z = jnp.zeros((OL.OBS_SIZE,), jnp.float32)
+        (env_state, opp, s1, s2), (traj, ep) = jax.lax.scan(
+            step, (ts.env_state, ts.opp, z, z), jax.random.split(key, cfg.num_steps))
+        _, last_value = self.policy(ts.params, norm, env_state.last_obs)
+        last_value = self.rows(last_value)
+        # observation moments of this rollout (global over devices)
+        cnt = jnp.float32(cfg.num_steps * self.n * self.A)
+        cnt, s1, s2 = self._psum(cnt), self._psum(s1), self._psum(s2)
+        b_mean_dev = s1 / cnt
+        b_mean = norm.mean + b_mean_dev
+        b_var = jnp.maximum(s2 / cnt - b_mean_dev**2, 0.0)
+        ep = jax.tree.map(lambda x: self._psum(x.sum()), ep)
+        w = traj.valid.astype(jnp.float32)
+        ep["reward"] = self._psum((traj.reward * w).sum()) / jnp.maximum(self._psum(w.sum()), 1.0)
+        ts = ts.replace(env_state=env_state, opp=opp)
+        return ts, traj, last_value, (b_mean, b_var, cnt), ep
+
+    # ------------------------------------------------------------------ learn
+    def _loss(self, params, mb, hp: HyperParams, denom):
+        cfg = self.cfg
+        obs, raw, logp_old, v_old, adv, target, w = mb
+        mean_pre, log_std, v = self.net.apply(params, obs)
+        dist = make_dist(cfg.action_dist, mean_pre, log_std)
+        logp = dist.log_prob(raw)
+        ent = dist.entropy(raw)
+        msum = lambda x: (x * w).sum() / denom  # noqa: E731  (local part of a global mean)
+        if cfg.norm_adv:
+            mu = self._psum((adv * w).sum()) / denom
+            var = self._psum((((adv - mu) ** 2) * w).sum()) / denom
+            adv = (adv - mu) / (jnp.sqrt(var) + 1e-8)
+        log_ratio = logp - logp_old
+        ratio = jnp.exp(log_ratio)
+        eps = hp.clip_eps
+        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - eps, 1.0 + eps) * adv)
+        vl = (v - target) ** 2
+        if cfg.vf_clip > 0:
+            vc = v_old + jnp.clip(v - v_old, -cfg.vf_clip, cfg.vf_clip)
+            vl = jnp.maximum(vl, (vc - target) ** 2)
+        pg_loss, v_loss, entropy = msum(pg), 0.5 * msum(vl), msum(ent)
+        loss = pg_loss + hp.vf_coef * v_loss - hp.ent_coef * entropy
+        aux = {"loss": loss, "pg_loss": pg_loss, "v_loss": v_loss, "entropy": entropy,
+               "approx_kl": msum((ratio - 1.0) - log_ratio),
+               "clip_frac": msum((jnp.abs(ratio - 1.0) > eps).astype(jnp.float32))}
+        return loss, aux
+
+    def _learn(self, ts: TrainState, traj: Transition, last_value, key):
+        cfg = self.cfg
+        hp = ts.hparams
+        adv, target = compute_gae(traj.reward, traj.value, last_value, traj.done,
+                                  traj.terminated, traj.valid, hp.gamma, hp.gae_lambda)
+        w = traj.valid.astype(jnp.float32)
+        flat = lambda x: x.reshape((self.batch_rows,) + x.shape[2:])  # noqa: E731
+        batch = tuple(flat(x) for x in (traj.obs, traj.raw_action, traj.logp, traj.value, adv,
+                                        target, w))
+        m, mb = cfg.num_minibatches, self.mb_size
+        grad_fn = jax.value_and_grad(self._loss, has_aux=True)
+
+        def minibatch(carry, data):
+            params, opt_state = carry
+            denom = jnp.maximum(self._psum(data[-1].sum()), 1.0)
+            (_, aux), grads = grad_fn(params, data, hp, denom)
+            grads = self._psum(grads)
+            aux = {k: self._psum(v) for k, v in aux.items()}
+            aux["grad_norm"] = optax.global_norm(grads)
+            updates, opt_state = self.tx.update(grads, opt_state, params)
+            params = jax.tree.map(lambda p, u: p - hp.lr * u, params, updates)
+            return (params, opt_state), aux
+
+        def epoch(carry, k):
+            perm = jax.random.permutation(k, self.batch_rows)[: m * mb]
+            mbs = tuple(x[perm].reshape((m, mb) + x.shape[1:]) for x in batch)
+            return jax.lax.scan(minibatch, carry, mbs)
+
+        (params, opt_state), aux = jax.lax.scan(
+            epoch, (ts.params, ts.opt_state), jax.random.split(key, cfg.update_epochs))
+        stats = {k: v.mean() for k, v in aux.items()}
+        # explained variance of the rollout's value predictions (valid rows, global)
+        n = jnp.maximum(self._psum(w.sum()), 1.0)
+        t_mean = self._psum((target * w).sum()) / n
+        t_var = self._psum((((target - t_mean) ** 2) * w).sum()) / n
+        r = target - traj.value
+        r_mean = self._psum((r * w).sum()) / n
+        r_var = self._psum((((r - r_mean) ** 2) * w).sum()) / n
+        stats["explained_var"] = 1.0 - r_var / jnp.maximum(t_var, 1e-8)
+        stats["std"] = jnp.exp(jnp.clip(params["params"]["log_std"], -5.0, 2.0)).mean()
+        return params, opt_state, stats
+
+    # ------------------------------------------------------------------ update
+    def _rollout_part(self, ts: TrainState):
+        key, k_roll, k_learn = jax.random.split(ts.key, 3)
+        ts = ts.replace(key=key)
+        ts, traj, last_value, moments, ep = self._rollout(ts, self._local_key(k_roll))
+        return ts, traj, last_value, moments, ep, k_learn
+
+    def _learn_part(self, ts, traj, last_value, moments, ep, k_learn):
+        cfg = self.cfg
+        params, opt_state, stats = self._learn(ts, traj, last_value, self._local_key(k_learn))
+        obs_norm = ts.obs_norm.merge(*moments) if cfg.norm_obs else ts.obs_norm
+        opp = ts.opp
+        update = ts.update + 1
+        if self.n_pool:
+            snap = (update % cfg.pool_every) == 0
+            slot = opp.pool_count % cfg.pool_size
+            put = lambda buf, x: buf.at[slot].set(jnp.where(snap, x, buf[slot]))  # noqa: E731
+            opp = opp.replace(pool_params=jax.tree.map(put, opp.pool_params, params),
+                              pool_norm=jax.tree.map(put, opp.pool_norm, obs_norm),
+                              pool_count=opp.pool_count + snap.astype(jnp.int32))
+        ts = ts.replace(params=params, opt_state=opt_state, obs_norm=obs_norm, opp=opp,
+                        update=update)
+        return ts, self._metrics(ep, stats)
+
+    def _metrics(self, ep, stats):
+        n = jnp.maximum(ep["episodes"], 1.0)
+        has = ep["episodes"] > 0
+        nan = jnp.float32(jnp.nan)
+        per_ep = lambda x: jnp.where(has, x / n, nan)  # noqa: E731
+        out = {
+            "episodes": ep["episodes"], "reward": ep["reward"],
+            "return": per_ep(ep["return"]), "length": per_ep(ep["length"]),
+            "laps": per_ep(ep["laps"]), "overtakes": per_ep(ep["overtakes"]),
+            "crash": per_ep(ep["crash"]), "collisions": per_ep(ep["collisions"]),
+            "car_collisions": per_ep(ep["car_collisions"]), "ahead": per_ep(ep["ahead"]),
+            "lap_time": jnp.where(ep["lap_time_n"] > 0,
+                                  ep["lap_time_sum"] / jnp.maximum(ep["lap_time_n"], 1.0), nan),
+        }
+        if self.n_pp:
+            npp = jnp.maximum(ep["pp_episodes"], 1.0)
+            hpp = ep["pp_episodes"] > 0
+            out["pp_ahead"] = jnp.where(hpp, ep["pp_ahead"] / npp, nan)
+            out["pp_collisions"] = jnp.where(hpp, ep["pp_collisions"] / npp, nan)
+        out.update(stats)
+        return out
+
+    def _update_local(self, ts: TrainState):
+        return self._learn_part(*self._rollout_part(ts))
+
+    def train_chunk(self, ts: TrainState, num_updates: int):
+        """`num_updates` updates in one lax.scan: (state, metrics dict of (num_updates,))."""
+        return jax.lax.scan(lambda s, _: self.update(s), ts, None, num_updates)
+
+    def timing_fns(self):
+        """(rollout, learn) as separately jittable functions, to time the two phases.
+
+        rollout(state) -> intermediate tuple; learn(*intermediate) -> (state, metrics).
+        """
+        if not self.sharded:
+            return self._rollout_part, self._learn_part
+        tr = jax.tree.map(lambda _: P(None, AXIS), Transition(*([0] * 8)))
+        mid = (self.specs, tr, P(AXIS), (P(), P(), P()), P(), P())
+        ro = self._shard(self._rollout_part, (self.specs,), mid)
+        le = self._shard(self._learn_part, mid, (self.specs, P()))
+        return ro, le
+
+
+# ------------------------------------------------------------------------------------- API
+
+
+def make_train(config: Config, tracks=None):
+    """PureJaxRL-style: returns a pure, jittable `train(key, hparams=None) -> (state, metrics)`.
+
+    hparams: a HyperParams (default from config); vmap train over keys and/or hparams for
+    seeds / sweeps (num_devices must then be 1). metrics: dict of (num_updates,) arrays.
+    """
+    ppo = PPO(config, tracks)
+
+    def train(key, hparams: HyperParams | None = None):
+        hp = HyperParams.from_config(config) if hparams is None else hparams
+        return ppo.train_chunk(ppo.init(key, hp), config.num_updates)
+
+    train.ppo = ppo
+    return train
+
+
+def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: float | None = None,
+                  opp_speed: float = 1.5, start_gap=(2.0, 8.0), lookahead: float | None = None):
+    """Deterministic evaluation of car 0 against a pure-pursuit car starting `start_gap` m ahead.
+
+    Returns `evaluate(params, obs_norm, key) -> dict` of per-episode arrays (num_envs,), one
+    episode per env: crashed (car 0), collision (any car), car_collision, ahead (car 0 leads at
+    the end and did not crash), overtakes, laps, lap_time (s, first full lap, 0 if none),
+    distance (m), time (s). `summarize_eval` turns it into rates.
+    """
+    if config.num_agents != 2:
+        raise ValueError("make_evaluate needs num_agents == 2")
+    if tracks is None:
+        from jaxrace.track import load_trackset
+
+        tracks, _ = load_trackset(list(config.track))
+    cfg = config.replace(num_envs=num_envs, num_devices=1, pursuit_frac=0.0, pool_frac=0.0,
+                         num_minibatches=1, start_gap=tuple(start_gap), start_swap_prob=0.0,
+                         max_time=float(max_time or config.max_time),
+                         opp_speed=(opp_speed, opp_speed))
+    ppo = PPO(cfg, tracks)
+    env = ppo.env
+    la = config.opp_lookahead if lookahead is None else lookahead
+    steps = int(math.ceil(cfg.max_time / (0.01 * cfg.substeps))) + 1
+
+    def one(params, stats, key):
+        envp = ppo.base_params.replace(rewards=HyperParams.from_config(cfg).rewards)
+        _, st = env.reset(key, envp)
+        f = jnp.float32
+        z = jnp.zeros((), f)
+        rec0 = dict(done=jnp.zeros((), bool), crashed=z, collision=z, car_collision=z, ahead=z,
+                    overtakes=z, laps=z, lap_time=z, distance=z, time=z)
+
+        def body(c, k):
+            st, rec = c
+            a0 = ppo.act_deterministic(params, stats, st.last_obs[0])
+            a1 = drivers.pure_pursuit(st, envp, la, opp_speed)[1]
+            _, st2, _, done, info = env.step(k, st, jnp.stack([a0, a1]), envp)
+            live = ~rec["done"]
+            first_lap = (rec["lap_time"] == 0) & (info["lap_time"][0] > 0)
+            upd = lambda old, new: jnp.where(live & done, new, old)  # noqa: E731
+            rec = dict(
+                done=rec["done"] | done,
+                crashed=upd(rec["crashed"], info["terminated"][0].astype(f)),
+                collision=upd(rec["collision"], info["terminated"].any().astype(f)),
+                car_collision=upd(rec["car_collision"], info["car_collision"].any().astype(f)),
+                ahead=upd(rec["ahead"], (st2.lead[0] & ~info["terminated"][0]).astype(f)),
+                overtakes=upd(rec["overtakes"], info["overtakes"][0].astype(f)),
+                laps=upd(rec["laps"], info["laps"][0].astype(f)),
+                lap_time=jnp.where(live & first_lap, info["lap_time"][0], rec["lap_time"]),
+                distance=upd(rec["distance"], st2.race_pos[0] - st2.start_pos[0]),
+                time=upd(rec["time"], info["time"]),
+            )
+            return (st2, rec), None
+
+        (_, rec), _ = jax.lax.scan(body, (st, rec0), jax.random.split(key, steps))
+        rec.pop("done")
+        return rec
+
+    def evaluate(params, obs_norm, key):
+        return jax.vmap(one, (None, None, 0))(params, obs_norm, jax.random.split(key, num_envs))
+
+    return evaluate
+
+
+def summarize_eval(rec: dict, ref_lap_time: float | None = None) -> dict:
+    """Rates and means of make_evaluate's per-episode record (host numpy)."""
+    r = {k: np.asarray(v) for k, v in rec.items()}
+    laps = r["lap_time"] > 0
+    out = {
+        "episodes": int(r["crashed"].size),
+        "success_rate": float(np.mean(r["ahead"])),  # ahead at the end, no crash of car 0
+        "overtake_rate": float(np.mean(r["overtakes"] > 0)),
+        "collision_rate": float(np.mean(r["collision"])),
+        "car_collision_rate": float(np.mean(r["car_collision"])),
+        "crash_rate": float(np.mean(r["crashed"])),
+        "lap_rate": float(np.mean(laps)),
+        "lap_time": float(np.mean(r["lap_time"][laps])) if laps.any() else None,
+        "mean_speed": float(np.mean(r["distance"] / np.maximum(r["time"], 1e-6))),
+    }
+    if ref_lap_time and out["lap_time"]:
+        out["lap_time_ref"] = float(ref_lap_time)
+        out["lap_time_ratio"] = out["lap_time"] / float(ref_lap_time)
+    return out

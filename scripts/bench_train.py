@@ -1,0 +1,108 @@
+"""End-to-end training throughput: agent-steps/s of env + PPO learning (paper network).
+
+For each env count, a jitted chunk of `--chunk` PPO updates (rollout of `--steps` control steps
+of both cars, 108-beam observations, GAE, `--epochs` epochs of `--minibatches` minibatches on the
+162-256-256-2 actor and critic) is compiled ahead of time and run for at least `--min-time`
+seconds. agent-steps = envs x cars x steps per update (self-play: every car-step also trains).
+The rollout and learning phases are also timed apart (separately jitted functions).
+The last line printed is one JSON object.
+
+    python scripts/bench_train.py --json [--track default] [--sizes 64,256,1024]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+from jaxrace.config import Config
+from jaxrace.ppo import PPO
+from jaxrace.track import load_trackset
+
+
+def _time(fn, *args, min_time=1.0):
+    out = jax.block_until_ready(fn(*args))
+    n, t0 = 0, time.perf_counter()
+    while True:
+        out = jax.block_until_ready(fn(*args))
+        n += 1
+        if time.perf_counter() - t0 >= min_time:
+            return (time.perf_counter() - t0) / n, out
+
+
+def bench(cfg: Config, tracks, chunk: int, min_time: float, phases: bool) -> dict:
+    ppo = PPO(cfg, tracks)
+    state = jax.jit(ppo.init)(jax.random.PRNGKey(cfg.seed))
+    t0 = time.perf_counter()
+    run = jax.jit(ppo.train_chunk, static_argnums=1).lower(state, chunk).compile()
+    compile_s = time.perf_counter() - t0
+    state, _ = jax.block_until_ready(run(state))  # warm-up
+    calls, t0 = 0, time.perf_counter()
+    while True:
+        state, m = jax.block_until_ready(run(state))
+        calls += 1
+        el = time.perf_counter() - t0
+        if el >= min_time:
+            break
+    if not np.all(np.isfinite(np.asarray(m["loss"]))):
+        raise RuntimeError("non-finite loss during the benchmark")
+    per_update = el / (calls * chunk)
+    res = {"num_envs": cfg.num_envs, "num_steps": cfg.num_steps, "epochs": cfg.update_epochs,
+           "minibatches": cfg.num_minibatches, "minibatch_rows": ppo.mb_size * cfg.num_devices,
+           "opponent": "pursuit" if cfg.pursuit_frac > 0 else "self",
+           "agent_steps_per_s": round(cfg.agent_steps_per_update / per_update, 1),
+           "env_steps_per_s": round(cfg.num_envs * cfg.num_steps / per_update, 1),
+           "update_ms": round(per_update * 1e3, 2), "compile_s": round(compile_s, 2)}
+    if phases:
+        ro, le = ppo.timing_fns()
+        ro, le = jax.jit(ro), jax.jit(le)
+        t_ro, mid = _time(ro, state, min_time=min_time / 2)
+        t_le, _ = _time(le, *mid, min_time=min_time / 2)
+        res["rollout_ms"] = round(t_ro * 1e3, 2)
+        res["learn_ms"] = round(t_le * 1e3, 2)
+        res["rollout_agent_steps_per_s"] = round(cfg.agent_steps_per_update / t_ro, 1)
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--track", default="default")
+    ap.add_argument("--sizes", default="64,256,1024", help="env counts, comma-separated")
+    ap.add_argument("--steps", type=int, default=32, help="rollout horizon")
+    ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--minibatches", type=int, default=4)
+    ap.add_argument("--chunk", type=int, default=2, help="updates per jitted call")
+    ap.add_argument("--opponent", choices=("self", "pursuit"), default="self",
+                    help="self: both cars learn; pursuit: car 1 is scripted")
+    ap.add_argument("--min-time", type=float, default=5.0, help="s per measurement")
+    ap.add_argument("--no-phases", action="store_true", help="skip the rollout/learn split")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="further Config overrides")
+    ap.add_argument("--json", action="store_true", help="print only the JSON line")
+    args = ap.parse_args()
+    from jaxrace.config import parse_overrides
+
+    tracks, _ = load_trackset(args.track)
+    results = []
+    for n in (int(s) for s in args.sizes.split(",")):
+        cfg = Config(track=(args.track,), num_envs=n, num_steps=args.steps,
+                     update_epochs=args.epochs, num_minibatches=args.minibatches,
+                     hidden=(256, 256), pursuit_frac=1.0 if args.opponent == "pursuit" else 0.0,
+                     num_updates=1000).replace(**parse_overrides(args.set))
+        r = bench(cfg, tracks, args.chunk, args.min_time, not args.no_phases)
+        results.append(r)
+        if not args.json:
+            print(json.dumps(r), flush=True)
+    best = max(results, key=lambda r: r["agent_steps_per_s"])
+    print(json.dumps({"device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
+                      "track": args.track, "network": "162-256-256-2 actor + critic",
+                      "obs_beams": 108, "best_agent_steps_per_s": best["agent_steps_per_s"],
+                      "results": results}))
+
+
+if __name__ == "__main__":
+    main()
