@@ -11,11 +11,15 @@ Method (`extract_centerline`):
    holds the largest hole is flood-filled. Its outer contour runs along the skeleton loop
    nearest to the hole, i.e. the medial line of the corridor around it.
 4. That contour is smoothed with a circular Gaussian (the seam is treated like any other
-   point), resampled at a fixed spacing, oriented (counter-clockwise unless `direction`
-   says otherwise) and started at the point nearest `start_xy`.
+   point), resampled at a fixed spacing, moved towards the middle between the walls once
+   (a smoothed, bounded shift), oriented (counter-clockwise unless `direction` says
+   otherwise) and started at the point nearest `start_xy`.
 5. Widths are measured along the right / left normal to the first non-free cell
-   (distance to that cell's edge), capped at 1.5 x their local median so that doorways and
-   side rooms do not produce width spikes.
+   (distance to that cell's edge), capped at 1.5 x their median over +-3 m of loop and at
+   twice the distance to the nearest wall, so that doorways and side rooms do not produce
+   width spikes.
+Gaps narrower than `min_passage` (0.5 m) are closed and specks smaller than `min_hole`
+(0.1 m^2) are filled first, so SLAM clutter neither splits the corridor nor bends the loop.
 
 Output: (N, 4) [x, y, w_right, w_left] in metres, an open loop (first point not repeated),
 right / left as seen in the driving direction (the centerline CSV convention).
@@ -162,7 +166,7 @@ def _circular_median(x: np.ndarray, win: int) -> np.ndarray:
 def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str | None = None,
                        start_xy=(0.0, 0.0), smooth: float = 0.3, width_cap: float = 1.5,
                        min_area: float = 1.0, min_hole: float = 0.1,
-                       min_passage: float = 0.5) -> np.ndarray:
+                       min_passage: float = 0.5, recentre: int = 1) -> np.ndarray:
     """Centerline (N, 4) [x, y, w_right, w_left] [m] of the main track loop of an occupancy map.
 
     spacing [m]: point spacing of the output (exactly L / round(L / spacing)).
@@ -175,6 +179,7 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
     smaller than this inside the track (map noise) are ignored (filled) for the loop and widths.
     min_passage [m]: gaps narrower than this are treated as closed when looking for the loop
     (the loop runs on cells at least min_passage/2 from a wall); widths use the full map.
+    recentre: passes that move the loop towards the middle between its walls (smoothed).
     Raises CenterlineError when no free component holds a closed loop.
     """
     from scipy.ndimage import gaussian_filter1d
@@ -190,7 +195,7 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
     edt_full = distance_transform_edt(m.free) * m.resolution
     # cells a car can pass: gaps narrower than min_passage close up (SLAM clutter, door jambs)
     free = edt_full > 0.5 * min_passage if min_passage > 0 else m.free
-    lab, n, slices = _components(free)
+    lab, _, slices = _components(free)
     h, w = free.shape
     min_px = max(int(min_area / m.resolution**2), 16)
     min_hole_px = max(int(min_hole / m.resolution**2), 1)
@@ -248,25 +253,38 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
     want_ccw = direction != "cw"
     if (_signed_area(fine) > 0) != want_ccw:
         fine = fine[::-1]
-    pts = resample_loop(fine, spacing)
-    if start_xy is not None:
-        j = int(np.argmin(np.hypot(*(pts - np.asarray(start_xy, dtype=np.float64)).T)))
-        pts = np.roll(pts, -j, axis=0)
-    tang = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
-    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-    right = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
     from scipy.ndimage import map_coordinates
 
     edt = edt_full  # distance to the nearest wall of the full map (specks count: conservative)
     reach = float(3.0 * edt[mask].max() + 0.5)
-    w_r = _march(mask, m, pts, right, reach)
-    w_l = _march(mask, m, pts, -right, reach)
-    if width_cap and width_cap > 0:
-        win = int(round(6.0 / (loop_length(pts) / len(pts)))) | 1
-        cr = m.world_to_cell(pts) - 0.5
-        near = map_coordinates(edt, [cr[:, 1], cr[:, 0]], order=1)
-        w_r = np.minimum.reduce([w_r, width_cap * _circular_median(w_r, win), 2.0 * near])
-        w_l = np.minimum.reduce([w_l, width_cap * _circular_median(w_l, win), 2.0 * near])
+
+    def widths(pts):
+        tang = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
+        tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+        right = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
+        w_r = _march(mask, m, pts, right, reach)
+        w_l = _march(mask, m, pts, -right, reach)
+        if width_cap and width_cap > 0:
+            win = int(round(6.0 / (loop_length(pts) / len(pts)))) | 1
+            cr = m.world_to_cell(pts) - 0.5
+            near = map_coordinates(edt, [cr[:, 1], cr[:, 0]], order=1)
+            w_r = np.minimum.reduce([w_r, width_cap * _circular_median(w_r, win), 2.0 * near])
+            w_l = np.minimum.reduce([w_l, width_cap * _circular_median(w_l, win), 2.0 * near])
+        return right, w_r, w_l
+
+    pts = resample_loop(fine, spacing)
+    for _ in range(recentre):
+        # move to the middle of the (robust) walls; the shift is smoothed and kept small
+        right, w_r, w_l = widths(pts)
+        shift = 0.5 * (w_r - w_l)
+        sig = max(smooth, 0.3, float(np.median(w_r + w_l))) / (loop_length(pts) / len(pts))
+        shift = gaussian_filter1d(shift, sig, mode="wrap")
+        shift = np.clip(shift, -0.25 * np.minimum(w_r, w_l), 0.25 * np.minimum(w_r, w_l))
+        pts = resample_loop(pts + shift[:, None] * right, spacing)
+    if start_xy is not None:
+        j = int(np.argmin(np.hypot(*(pts - np.asarray(start_xy, dtype=np.float64)).T)))
+        pts = np.roll(pts, -j, axis=0)
+    right, w_r, w_l = widths(pts)
     if np.any(w_r <= 0) or np.any(w_l <= 0):
         raise CenterlineError(f"map {m.yaml_path or ''}: the extracted loop touches a wall")
     return np.column_stack([pts, w_r, w_l])

@@ -38,7 +38,7 @@ STATE_FILE = "state.msgpack"
 META_FILE = "meta.json"
 # Config fields a resumed run may change (they do not alter shapes or the computation per update;
 # num_updates changes the LR-anneal horizon, so a longer run is no longer bit-identical).
-RESUME_MUTABLE = ("chunk_updates", "num_updates")
+RESUME_MUTABLE = ("chunk_updates", "num_updates", "max_minutes")
 
 
 class CheckpointError(RuntimeError):

@@ -22,7 +22,8 @@ from flax import struct
 
 from jaxrace.env import REWARD_TERMS, RewardWeights
 
-__all__ = ["Config", "HyperParams", "PRESETS", "parse_overrides", "SWEEP_KEYS", "ConfigError"]
+__all__ = ["Config", "HyperParams", "PRESETS", "parse_overrides", "SWEEP_KEYS", "ConfigError",
+           "enable_compilation_cache"]
 
 _ACTIVATIONS = ("relu", "tanh", "elu", "silu")
 _ACTION_DISTS = ("gaussian", "tanh")
@@ -65,7 +66,7 @@ class Config:
     pool_size: int = 4  # snapshots kept in the ring buffer
     pool_every: int = 10  # updates between snapshots
     opp_speed: tuple[float, float] = (1.5, 1.5)  # m/s, scripted speed range, drawn per episode
-    opp_lookahead: float = 1.5  # m, pure-pursuit lookahead along the raceline
+    opp_lookahead: float = 0.6  # m, pure-pursuit lookahead (<= 0.6 m: no apex cutting)
 
     # ---------------------------------------------------------------- PPO
     num_envs: int = 64
@@ -97,6 +98,8 @@ class Config:
     seed: int = 0
     chunk_updates: int = 10  # updates per jitted host call (progress / checkpoint interval)
     num_devices: int = 1  # data-parallel devices (env batch split over a Mesh)
+    max_minutes: float = 0.0  # scripts/train.py wall-clock budget incl. compile (0: none); the
+    #   run then ends (LR annealed) at the update count that fits, fixed after the first chunk
 
     # ------------------------------------------------------------------------------------------
     def __post_init__(self):
@@ -125,7 +128,7 @@ class Config:
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
                 err(f"{k} must be a number > 0, got {v!r}")
-        nonneg = ("vf_clip", "vf_coef", "ent_coef")
+        nonneg = ("vf_clip", "vf_coef", "ent_coef", "max_minutes")
         for k in nonneg:
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
@@ -257,6 +260,7 @@ class HyperParams:
     vf_coef: Any
     gae_lambda: Any
     gamma: Any
+    anneal_updates: Any  # LR anneal horizon (updates); train.py may shorten it (max_minutes)
     rewards: RewardWeights
 
     @classmethod
@@ -266,6 +270,7 @@ class HyperParams:
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(lr=f(cfg.lr), ent_coef=f(cfg.ent_coef), clip_eps=f(cfg.clip_eps),
                    vf_coef=f(cfg.vf_coef), gae_lambda=f(cfg.gae_lambda), gamma=f(cfg.gamma),
+                   anneal_updates=f(cfg.num_updates),
                    rewards=RewardWeights(**{k: f(getattr(cfg, f"rew_{k}")) for k in REWARD_TERMS}))
 
 
@@ -329,3 +334,23 @@ def parse_overrides(items) -> dict:
         k, v = item.split("=", 1)
         out[k.strip()] = parse_value(k.strip(), v)
     return out
+
+
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Turn on JAX's persistent compilation cache (compiles of the env take ~20-40 s on CPU).
+
+    path: the cache directory; default $JAXRACE_JIT_CACHE or ~/.cache/jaxrace/xla. Set
+    JAXRACE_JIT_CACHE=0 to disable. Returns the directory used (None when disabled).
+    """
+    import os
+    from pathlib import Path
+
+    import jax
+
+    path = path if path is not None else os.environ.get(
+        "JAXRACE_JIT_CACHE", str(Path.home() / ".cache" / "jaxrace" / "xla"))
+    if not path or path == "0":
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path

@@ -3,8 +3,8 @@
 Both return normalised actions (..., 2) in [-1, 1] as RaceEnv.step expects them
 ([steer / steer_max, speed mapped from [speed_min, speed_max]]).
 
-    act = pure_pursuit(state, params, lookahead=1.5, speed=1.5)     # (A, 2), one env
-    act = jax.vmap(pure_pursuit, (0, None, None, 0))(states, params, 1.5, speeds)  # batched
+    act = pure_pursuit(state, params, lookahead=0.6, speed=1.5)     # (A, 2), one env
+    act = jax.vmap(pure_pursuit, (0, None, None, 0))(states, params, 0.6, speeds)  # batched
 """
 
 from __future__ import annotations
@@ -39,10 +39,14 @@ def pure_pursuit_steer(pose, target_xy, wheelbase):
     return jnp.arctan(wheelbase * 2.0 * y_l / d2)
 
 
-def pure_pursuit(state: EnvState, params: EnvParams, lookahead=1.5, speed=1.5, offset=0.0):
+def pure_pursuit(state: EnvState, params: EnvParams, lookahead=0.6, speed=1.5,
+                 offset=0.0):
     """Pure pursuit of the raceline for every car of one env: actions (A, 2) in [-1, 1].
 
-    lookahead: m along the raceline ahead of each car's projection (state.s).
+    lookahead: m along the raceline ahead of each car's projection (state.s). Pure pursuit cuts
+        corners by about lookahead^2 * curvature / 8 and the min-curvature racelines pass apexes
+        with ~5 cm clearance: 0.6 m drives every shipped track and Spielberg crash-free at
+        1-3 m/s, 1.0 m hits the default track's tightest apex at 1.5 m/s.
     speed: m/s target (scalar or (A,)). offset: m lateral shift of the followed line (left +).
     Needs only state.cars.pose, state.s, state.track_id, state.vehicle and params.tracks.
     """

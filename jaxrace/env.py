@@ -50,9 +50,12 @@ class EnvConfig:
     integrator: str = "rk4"
     model: str = "st"
     scan_mode: str = "obs"  # "obs": only the 108 observed beams; "full": all 1080 (info["scan"])
-    lidar_iterations: int = 12  # ray-marching steps for every beam (see jaxrace.lidar)
-    lidar_refine_iterations: int = 36  # more steps for the beams still running after that ...
-    lidar_refine_fraction: float = 0.25  # ... up to this share of the beams
+    # LiDAR marching budget (see jaxrace.lidar). None = the mode's default: "obs" runs 16 plain
+    # steps per beam (the per-scan gather of unfinished beams costs more than it saves on 108
+    # beams); "full" runs the parity-grade 12 steps + 36 more for up to 25% of the beams.
+    lidar_iterations: int | None = None
+    lidar_refine_iterations: int | None = None
+    lidar_refine_fraction: float = 0.25
     projection_window: int = 24  # raceline points searched on each side of the last projection
     collision_spacing: float = 0.05  # m between footprint test points
 
@@ -68,11 +71,13 @@ class EnvConfig:
 
     @property
     def lidar_spec(self) -> lidar.LidarSpec:
-        stride = OL.BEAM_STRIDE if self.scan_mode == "obs" else 1
+        obs = self.scan_mode == "obs"
+        it = self.lidar_iterations if self.lidar_iterations is not None else (16 if obs else 12)
+        ref = self.lidar_refine_iterations
+        ref = ref if ref is not None else (0 if obs else 36)
         return lidar.LidarSpec(num_beams=OL.NUM_BEAMS_FULL, fov=OL.FOV, max_range=OL.RANGE_CLIP,
-                               stride=stride, iterations=self.lidar_iterations,
-                               refine_iterations=self.lidar_refine_iterations,
-                               refine_fraction=self.lidar_refine_fraction)
+                               stride=OL.BEAM_STRIDE if obs else 1, iterations=it,
+                               refine_iterations=ref, refine_fraction=self.lidar_refine_fraction)
 
 
 @struct.dataclass

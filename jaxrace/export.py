@@ -35,16 +35,25 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
-from jaxrace import __version__, obs_layout as OL
+from jaxrace import __version__
+from jaxrace import obs_layout as OL
 from jaxrace.inference import FORMAT_NAME, FORMAT_VERSION, Policy
 
-__all__ = ["export_arrays", "save_policy", "checkpoint_export_inputs", "export_checkpoint",
-           "jax_reference_policy", "flax_params_from_policy", "trainer_norm_eps"]
+__all__ = [
+    "checkpoint_export_inputs",
+    "export_arrays",
+    "export_checkpoint",
+    "flax_params_from_policy",
+    "jax_reference_policy",
+    "save_policy",
+    "trainer_norm_eps",
+]
 
 _CONFIG_KEYS = ("hidden", "activation", "action_dist", "norm_obs", "obs_clip")
 _ENV_KEYS = ("steer_max", "speed_min", "speed_max")
@@ -180,7 +189,8 @@ def save_policy(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Pa
 
 
 def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = None) -> dict:
-    """export_arrays' keyword inputs from a `jaxrace.checkpoint` directory (imports JAX).
+    """export_arrays' keyword inputs from a `jaxrace.checkpoint` directory, or a run directory
+    holding one as ``checkpoint/`` (imports JAX).
 
     Reads ``params``, ``obs_norm`` {mean, var, count} and meta ``config``; the env parameters
     are built as `jaxrace.ppo.PPO` builds them (EnvParams defaults, speed_max from the Config);
@@ -191,6 +201,9 @@ def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = 
     from jaxrace.env import EnvConfig, RaceEnv
     from jaxrace.track import load_trackset
 
+    checkpoint = Path(checkpoint)
+    if not (checkpoint / "meta.json").is_file() and (checkpoint / "checkpoint").is_dir():
+        checkpoint = checkpoint / "checkpoint"  # a run directory of scripts/train.py
     sd, meta = load_raw(checkpoint)
     cfg = Config.from_dict(meta["config"])
     try:

@@ -24,15 +24,24 @@ import json
 import math
 import os
 import zipfile
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from jaxrace import obs_layout as OL
 from jaxrace.observation import build_observation, project
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "PolicyFormatError", "Policy", "ObservationBuilder",
-           "Driver", "resample_closed_np", "scan_angles_ok", "FAST_NP"]
+__all__ = [
+    "FAST_NP",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "Driver",
+    "ObservationBuilder",
+    "Policy",
+    "PolicyFormatError",
+    "resample_closed_np",
+    "scan_angles_ok",
+]
 
 FORMAT_NAME = "jaxrace-policy"
 FORMAT_VERSION = 1
@@ -100,19 +109,6 @@ def _finite_or_raise(x: np.ndarray, what: str) -> None:
         bad = np.flatnonzero(~np.isfinite(np.ravel(x)))
         raise ValueError(f"{what} contains non-finite values at {bad[:10].tolist()}: "
                          f"{np.ravel(x)[bad[:10]].tolist()}")
-
-
-def _vec(x, n: int, what: str, out: np.ndarray | None = None) -> np.ndarray:
-    """x as a finite (n,) array (into `out` if given); ValueError otherwise."""
-    a = np.asarray(x, dtype=out.dtype if out is not None else np.float64)
-    if a.shape != (n,):
-        raise ValueError(f"{what} must have shape ({n},), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{what} must be finite, got {a.tolist()}")
-    if out is None:
-        return a
-    out[...] = a
-    return out
 
 
 def _slot_of(i: int) -> str:
@@ -518,13 +514,17 @@ class ObservationBuilder:
         if angle_min is not None or angle_increment is not None:
             self.check_scan_angles(angle_min, angle_increment)
         f = self.dtype
-        self._ego_pose = np.zeros(3, f)
-        self._ego_vel = np.zeros(3, f)
-        self._opp_pose = np.zeros(3, f)
-        self._opp_vel = np.zeros(3, f)
-        self._prev = np.zeros(2, f)
-        self._xy2 = np.zeros((2, 2), f)
-        self._xy1 = np.zeros((1, 2), f)
+        self._buf = np.zeros(14, f)
+        b = self._buf
+        self._views = (b[0:3], b[3:6], b[6:8], b[8:11], b[11:14])
+        self._pt = np.zeros(2, f)
+        w = window
+        self._line_ext = np.concatenate([self.line_xy[-w:], self.line_xy, self.line_xy[:w]])
+        self._lx = list(self.line_xy[:, 0])  # numpy scalars: fast to index from Python
+        self._ly = list(self.line_xy[:, 1])
+        self._ds = float(self.length / self.num_points)  # as observation.project: f(L) / N
+        self._length_f = float(self.length)
+        self._tiny = f.type(1e-12)
         self._one = f.type(1.0)
         self._zero = f.type(0.0)
         self.reset()
@@ -577,30 +577,59 @@ class ObservationBuilder:
         self._checked_angles = (am, ai)
 
     # ------------------------------------------------------------------ projection
-    def project(self, xy: np.ndarray, cars: Sequence[int]):
-        """(s, lat) arrays (K,) of the points xy (K, 2) for cars (0 ego, 1 opponent), updating
-        each car's last index (windowed search with a global fallback)."""
-        xp = self.xp
+    def project(self, x, y, car: int) -> tuple[float, float]:
+        """(s m, lateral error m) of point (x, y) for `car` (0 ego, 1 opponent), updating its
+        last index: windowed search, global fallback (see the class docstring).
+
+        The windowed path is a scalar twin of `jaxrace.observation.project` (same candidates,
+        tie-breaks and float32 / float64 arithmetic; bit-identical, see tests), ~5x faster for
+        one point than the array version; the global path calls project itself.
+        """
+        f = self.dtype.type
+        x, y = f(x), f(y)
+        n, w = self.num_points, self.window
+        c = self._idx[car]
+        if c is not None:
+            pt = self._pt
+            pt[0], pt[1] = x, y
+            d = self._line_ext[c: c + 2 * w + 1] - pt
+            k = int((d * d).sum(-1).argmin())
+            if 0 < k < 2 * w:
+                i = (c - w + k) % n
+                s, lat = self._refine(x, y, i)
+                self._idx[car] = i
+                return s, lat
+        xy = np.array([x, y], self.dtype)
+        s, lat, i = project(self.xp, self.line_xy, self.length, xy)
+        self._idx[car] = int(i)
+        return float(s), float(lat)
+
+    def _refine(self, x, y, i: int) -> tuple[float, float]:
+        """observation.project's refinement on segments (i-1, i) and (i, i+1), scalar form."""
         n = self.num_points
-        w = self.window
-        idx = [self._idx[c] for c in cars]
-        if all(i is not None for i in idx):
-            center = np.asarray(idx)
-            s, lat, i = project(xp, self.line_xy, self.length, xy, center, w)
-            off = (i - center + w) % n
-            edge = (off == 0) | (off == 2 * w)
-            if edge.any():
-                sg, latg, ig = project(xp, self.line_xy, self.length, xy)
-                s, lat, i = (np.where(edge, sg, s), np.where(edge, latg, lat),
-                             np.where(edge, ig, i))
-        else:
-            s, lat, i = project(xp, self.line_xy, self.length, xy)
-        for k, c in enumerate(cars):
-            self._idx[c] = int(i[k])
-        return s, lat
+        lx, ly = self._lx, self._ly
+        zero, one = self._zero, self._one
+        best_d2 = best_s = best_lat = None
+        for j0 in (i - 1, i):
+            ja, jb = j0 % n, (j0 + 1) % n
+            ax, ay = lx[ja], ly[ja]
+            sx, sy = lx[jb] - ax, ly[jb] - ay
+            sl2 = sx * sx + sy * sy
+            if not sl2 >= self._tiny:
+                sl2 = self._tiny
+            dx, dy = x - ax, y - ay
+            t = (dx * sx + dy * sy) / sl2
+            t = min(max(t, zero), one)
+            ex, ey = x - (ax + t * sx), y - (ay + t * sy)
+            d2 = ex * ex + ey * ey
+            s = (j0 + float(t)) * self._ds
+            lat = float(np.sqrt(d2)) * (1.0 if sx * dy - sy * dx >= 0 else -1.0)
+            if best_d2 is None or d2 < best_d2:
+                best_d2, best_s, best_lat = d2, s, lat
+        return best_s % self._length_f, best_lat
 
     def _wrap_l(self, d: float) -> float:
-        L = float(self.length)
+        L = self._length_f
         return (d + 0.5 * L) % L - 0.5 * L
 
     # ------------------------------------------------------------------ build
@@ -615,6 +644,8 @@ class ObservationBuilder:
         prev_action: the last command sent [steer rad, speed m/s] (the env starts at [0, 0]).
         opp_pose / opp_vel: the opponent estimate, the same quantities in its own body frame,
         or None (no opponent: its slots are 0). Non-finite odometry / estimates raise ValueError.
+        After the call, s_ego, lat_ego, s_opp, lat_opp (m) and race_gap (m) hold this step's
+        projection and gap.
         """
         if angle_min is not None or angle_increment is not None:
             self.check_scan_angles(angle_min, angle_increment)
@@ -625,39 +656,61 @@ class ObservationBuilder:
         r = r[:: OL.BEAM_STRIDE]
         if r.dtype != self.dtype:
             r = r.astype(self.dtype)
-        ego_pose = _vec(ego_pose, 3, "ego_pose [x, y, yaw]", self._ego_pose)
-        ego_vel = _vec(ego_vel, 3, "ego_vel [vx, vy, yaw_rate]", self._ego_vel)
-        prev = _vec(prev_action, 2, "prev_action [steer, speed]", self._prev)
         has_opp = opp_pose is not None
+        if has_opp and opp_vel is None:
+            raise ValueError("opp_vel is needed with opp_pose ([vx, vy, yaw_rate] in the "
+                             "opponent's body frame; zeros if unknown)")
+        buf = self._buf  # [ego pose 3, ego vel 3, prev 2, opp pose 3, opp vel 3]
+        self._put(0, ego_pose, 3, "ego_pose [x, y, yaw]")
+        self._put(3, ego_vel, 3, "ego_vel [vx, vy, yaw_rate]")
+        self._put(6, prev_action, 2, "prev_action [steer, speed]")
         if has_opp:
-            opp_pose = _vec(opp_pose, 3, "opp_pose [x, y, yaw]", self._opp_pose)
-            if opp_vel is None:
-                raise ValueError("opp_vel is needed with opp_pose ([vx, vy, yaw_rate] in the "
-                                 "opponent's body frame; zeros if unknown)")
-            opp_vel = _vec(opp_vel, 3, "opp_vel [vx, vy, yaw_rate]", self._opp_vel)
-            xy = self._xy2
-            xy[0] = ego_pose[:2]
-            xy[1] = opp_pose[:2]
-            s, lat = self.project(xy, (0, 1))
-            s_ego, lat_ego, s_opp = s[0], lat[0], s[1]
-            self.s_opp, self.lat_opp = float(s[1]), float(lat[1])
+            self._put(8, opp_pose, 3, "opp_pose [x, y, yaw]")
+            self._put(11, opp_vel, 3, "opp_vel [vx, vy, yaw_rate]")
+            used = buf
         else:
-            xy = self._xy1
-            xy[0] = ego_pose[:2]
-            s, lat = self.project(xy, (0,))
-            s_ego, lat_ego = s[0], lat[0]
+            used = buf[:8]
+        if not np.isfinite(used).all():
+            self._raise_nonfinite_inputs(used)
+        ego_p, ego_v, prev = self._views[:3]
+        s_ego, lat_ego = self.project(buf[0], buf[1], 0)
+        if has_opp:
+            opp_p, opp_v = self._views[3:]
+            s_opp, lat_opp = self.project(buf[8], buf[9], 1)
+        else:
             self._idx[1] = self._s_prev[1] = None
             if not self._gap_seeded:
                 self._gap = None
-            opp_pose, opp_vel, s_opp = ego_pose, ego_vel, s_ego
-            self.s_opp = self.lat_opp = float("nan")
-        self.s_ego, self.lat_ego = float(s_ego), float(lat_ego)
-        gap = self._update_gap(self.s_ego, self.s_opp if has_opp else None)
+            opp_p, opp_v, s_opp, lat_opp = ego_p, ego_v, s_ego, float("nan")
+        self.s_ego, self.lat_ego = s_ego, lat_ego
+        self.s_opp, self.lat_opp = (s_opp, lat_opp) if has_opp else (float("nan"),) * 2
+        gap = self._update_gap(s_ego, s_opp if has_opp else None)
+        f = self.dtype.type
         obs = build_observation(
-            self.xp, r, ego_pose, ego_vel, opp_pose, opp_vel,
-            self._one if has_opp else self._zero, self.line_xy, self.length, s_ego, lat_ego,
-            s_opp, self.dtype.type(gap), prev)
+            self.xp, r, ego_p, ego_v, opp_p, opp_v, self._one if has_opp else self._zero,
+            self.line_xy, self.length, f(s_ego), f(lat_ego), f(s_opp), f(gap), prev)
         return obs.astype(np.float32, copy=False)
+
+    _NAMES = ("ego_pose", "ego_pose", "ego_pose", "ego_vel", "ego_vel", "ego_vel", "prev_action",
+              "prev_action", "opp_pose", "opp_pose", "opp_pose", "opp_vel", "opp_vel", "opp_vel")
+
+    def _put(self, at: int, x, n: int, what: str) -> None:
+        try:
+            ok = len(x) == n
+        except TypeError:
+            ok = False
+        if not ok:
+            raise ValueError(f"{what} must have shape ({n},), got {np.shape(x)}")
+        try:
+            self._buf[at: at + n] = x
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{what} must be {n} numbers: {e}") from None
+
+    def _raise_nonfinite_inputs(self, used) -> None:
+        bad = np.flatnonzero(~np.isfinite(used))
+        names = sorted({self._NAMES[k] for k in bad})
+        raise ValueError(f"non-finite odometry / estimate input(s) {names}: {used.tolist()}; "
+                         "refusing to build an observation (must be finite)")
 
     def _update_gap(self, s_ego: float, s_opp: float | None) -> float:
         se_prev, so_prev = self._s_prev

@@ -12,7 +12,8 @@
 One update = a rollout of `num_steps` control steps of every env (lax.scan over the vmapped env),
 GAE, then `update_epochs` passes over `num_minibatches` shuffled minibatches with the clipped
 PPO objective, a clipped value loss, an entropy bonus, global-norm gradient clipping and Adam
-(learning rate traced, optionally annealed linearly to 0).
+(learning rate traced, optionally annealed linearly to 0 per minibatch step over
+`hparams.anneal_updates` updates, also traced).
 
 Self-play batching. Each env's cars are split into learner rows and opponent rows. Envs are laid
 out (per device) as [scripted | pool | self-play] (counts from Config.env_split). Car 0 of every
@@ -214,16 +215,10 @@ class PPO:
         if self.mb_size < 1:
             raise ValueError(f"minibatch size is 0: {self.batch_rows} learner rows per device "
                              f"for {cfg.num_minibatches} minibatches")
-        total_steps = cfg.num_updates * cfg.update_epochs * cfg.num_minibatches
-
-        def frac(count):  # unit-LR schedule; the traced lr multiplies it
-            if not cfg.anneal_lr:
-                return jnp.ones((), jnp.float32)
-            return jnp.clip(1.0 - count / total_steps, 0.0, 1.0)
-
+        # unit-LR Adam; the traced lr (and the anneal factor) multiply its output, so both can
+        # be vmapped in a sweep and the anneal horizon can be set at run time (max_minutes)
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                              optax.scale_by_adam(eps=cfg.adam_eps),
-                              optax.scale_by_schedule(frac))
+                              optax.scale_by_adam(eps=cfg.adam_eps))
         self.sharded = cfg.num_devices > 1
         self.mesh = None
         if self.sharded:
@@ -286,7 +281,11 @@ class PPO:
         k_net, k_env, k_opp, k_state = jax.random.split(key, 4)
         params = self.net.init(k_net, jnp.zeros((1, OL.OBS_SIZE), jnp.float32))
         opt_state = self.tx.init(params)
-        _, env_state = self.venv.reset(self._local_key(k_env), self.env_params(hp))
+        # A zeroed env state flagged done: the first rollout step resets every env (an invalid,
+        # masked transition), so no separate reset program has to be compiled.
+        abstract = jax.eval_shape(self.venv.reset, k_env, self.env_params(hp))[1]
+        env_state = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), abstract)
+        env_state = env_state.replace(done=jnp.ones_like(env_state.done))
         k_idx, k_speed = jax.random.split(self._local_key(k_opp))
         pool_params = pool_norm = None
         if self.n_pool:
@@ -394,9 +393,10 @@ class PPO:
         norm = ts.obs_norm
 
         def step(carry, k):
-            env_state, opp, s1, s2 = carry
+            env_state, opp, s1, s2, cnt = carry
             k_act, k_env, k_opp, k_res = jax.random.split(k, 4)
             obs = env_state.last_obs  # (N, A, 162) raw
+            live = (~env_state.done).astype(jnp.float32)  # this step is a valid transition
             nobs = self.normalize(norm, obs)
             mean_pre, log_std, value = self.net.apply(ts.params, nobs)
             dist = make_dist(cfg.action_dist, mean_pre, log_std)
@@ -411,22 +411,24 @@ class PPO:
                 value=self.rows(value), reward=self.rows(rew) * cfg.reward_scale,
                 done=self.rows(per_car(done)), terminated=self.rows(info["terminated"]),
                 valid=self.rows(per_car(info["valid"])))
-            dev = obs - norm.mean
+            dev = (obs - norm.mean) * live[:, None, None]
             s1 = s1 + dev.sum((0, 1))
             s2 = s2 + (dev * dev).sum((0, 1))
-            return (env_state2, opp, s1, s2), (tr, self._episode_sums(info, done, env_state2))
+            cnt = cnt + live.sum() * self.A
+            return (env_state2, opp, s1, s2, cnt), (tr, self._episode_sums(info, done, env_state2))
 
         z = jnp.zeros((OL.OBS_SIZE,), jnp.float32)
-        (env_state, opp, s1, s2), (traj, ep) = jax.lax.scan(
-            step, (ts.env_state, ts.opp, z, z), jax.random.split(key, cfg.num_steps))
+        (env_state, opp, s1, s2, cnt), (traj, ep) = jax.lax.scan(
+            step, (ts.env_state, ts.opp, z, z, jnp.zeros((), jnp.float32)),
+            jax.random.split(key, cfg.num_steps))
         _, last_value = self.policy(ts.params, norm, env_state.last_obs)
         last_value = self.rows(last_value)
-        # observation moments of this rollout (global over devices)
-        cnt = jnp.float32(cfg.num_steps * self.n * self.A)
+        # observation moments of this rollout's valid steps (global over devices)
         cnt, s1, s2 = self._psum(cnt), self._psum(s1), self._psum(s2)
-        b_mean_dev = s1 / cnt
+        cnt_safe = jnp.maximum(cnt, 1.0)
+        b_mean_dev = s1 / cnt_safe
         b_mean = norm.mean + b_mean_dev
-        b_var = jnp.maximum(s2 / cnt - b_mean_dev**2, 0.0)
+        b_var = jnp.maximum(s2 / cnt_safe - b_mean_dev**2, 0.0)
         ep = jax.tree.map(lambda x: self._psum(x.sum()), ep)
         w = traj.valid.astype(jnp.float32)
         ep["reward"] = self._psum((traj.reward * w).sum()) / jnp.maximum(self._psum(w.sum()), 1.0)
@@ -473,24 +475,35 @@ class PPO:
         m, mb = cfg.num_minibatches, self.mb_size
         grad_fn = jax.value_and_grad(self._loss, has_aux=True)
 
+        e_n = cfg.update_epochs
+        horizon = jnp.maximum(hp.anneal_updates, 1.0) * (e_n * m)
+
         def minibatch(carry, data):
             params, opt_state = carry
+            step, data = data
             denom = jnp.maximum(self._psum(data[-1].sum()), 1.0)
             (_, aux), grads = grad_fn(params, data, hp, denom)
             grads = self._psum(grads)
             aux = {k: self._psum(v) for k, v in aux.items()}
             aux["grad_norm"] = optax.global_norm(grads)
             updates, opt_state = self.tx.update(grads, opt_state, params)
-            params = jax.tree.map(lambda p, u: p - hp.lr * u, params, updates)
+            lr = hp.lr
+            if cfg.anneal_lr:  # linear to 0 over anneal_updates, per minibatch step
+                lr = lr * jnp.clip(1.0 - step / horizon, 0.0, 1.0)
+            params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
+            aux["lr"] = lr
             return (params, opt_state), aux
 
-        def epoch(carry, k):
+        def epoch(carry, x):
+            k, e = x
             perm = jax.random.permutation(k, self.batch_rows)[: m * mb]
             mbs = tuple(x[perm].reshape((m, mb) + x.shape[1:]) for x in batch)
-            return jax.lax.scan(minibatch, carry, mbs)
+            steps = (ts.update * e_n + e) * m + jnp.arange(m)
+            return jax.lax.scan(minibatch, carry, (steps.astype(jnp.float32), mbs))
 
         (params, opt_state), aux = jax.lax.scan(
-            epoch, (ts.params, ts.opt_state), jax.random.split(key, cfg.update_epochs))
+            epoch, (ts.params, ts.opt_state),
+            (jax.random.split(key, e_n), jnp.arange(e_n)))
         stats = {k: v.mean() for k, v in aux.items()}
         # explained variance of the rollout's value predictions (valid rows, global)
         n = jnp.maximum(self._psum(w.sum()), 1.0)

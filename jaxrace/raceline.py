@@ -1,28 +1,29 @@
 """Minimum-curvature raceline (iterative QP after Heilmeier et al. 2019) and speed profile.
 
-Geometry (all lengths in metres, curvature in 1/m, angles in rad):
+Geometry (lengths in m, curvature in 1/m, angles in rad):
 
-- The reference line is the closed centerline resampled at an equal arc-length `spacing` h.
-  Its unit normals `n` point to the **right** of the driving direction, so the right wall is
-  at p + n * w_right and the left wall at p - n * w_left (the TUM convention).
-- The decision variable is one lateral shift alpha_i per reference point along the fixed
-  reference normal: r_i = p_i + alpha_i n_i (alpha > 0 moves right). Box constraints come
-  from the map (distance field along the normal) or from the widths, minus half the vehicle
-  width and a safety margin.
-- r is the periodic cubic spline through the r_i with a uniform parameter (one unit per
-  point). At the knots its derivatives are r' = K1 r, r'' = K2 r with K1, K2 circulant
-  matrices from the periodic tridiagonal (1, 4, 1) spline system. Their entries decay like
-  (2 - sqrt 3)^|k|, so they are stored as sparse banded matrices (truncated below 1e-13).
-- Curvature kappa = (x'y'' - y'x'') / (x'^2 + y'^2)^(3/2) is linearised around the current
-  line (both first and second derivatives; Heilmeier freezes the first derivatives, which
-  is the special case of this Jacobian with those terms dropped) and sum(ds_i kappa_i^2) is
-  minimised by a sparse QP (OSQP). The line is re-linearised and the QP re-solved, with a
-  damped step for the first iterations, until the linearisation error max|kappa_lin - kappa|
-  and the step are small.
+- The reference line is the closed centerline resampled at an equal arc-length `spacing`.
+  Unit normals point to the **right** of the driving direction: the right wall is at
+  p + n * w_right, the left wall at p - n * w_left (the TUM convention). The corridor the
+  line may use is [lo, hi] along these normals: from the map's distance field (clearance
+  >= half the car width + margin) or from the widths.
+- Each IQP iteration takes the current line at equal spacing (points p_i, normals n_i),
+  the lateral bounds of each point (its normal cast onto the two corridor curves), and
+  solves one QP for shifts a_i along n_i. The line is the periodic cubic spline through the
+  points with a uniform parameter: at the knots x'' = K x with K from the periodic
+  tridiagonal (1, 4, 1) system, so the QP carries the second derivatives as variables tied
+  by that sparse system (no dense 4N x 4N inverse). The curvature
+  kappa = (x'y'' - y'x'') / (x'^2 + y'^2)^(3/2) is linearised at the current line, with
+  the first derivatives frozen (Heilmeier, default) or fully ("full"), and sum kappa^2 is
+  minimised with Clarabel (sparse interior point). The shifted line is re-splined and
+  resampled; the first steps are damped; iteration stops when the linearisation error and
+  the shifts are small.
+- The final line is resampled at `step` (0.2 m) with heading (0 along +x) and curvature
+  from the spline.
 
-Speed profile: forward-backward passes over the closed loop with a lateral limit
-v^2 |kappa| <= ay_max, a top speed, and a longitudinal tyre capacity that falls with speed
-and is shared with the lateral acceleration (see `VehicleLimits`).
+Speed profile: forward-backward passes over the closed loop with v^2 |kappa| <= ay_max, a
+top speed and a longitudinal capacity that falls with speed and is shared with the lateral
+acceleration (`VehicleLimits`; the defaults reproduce the shipped f1tenth_racetracks files).
 """
 
 from __future__ import annotations
@@ -36,23 +37,24 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = [
-    "RacelineError",
-    "VehicleLimits",
+    "CAR_WIDTH",
     "RACETRACKS_LIMITS",
-    "Reference",
+    "RacelineError",
     "RacelineResult",
-    "prepare_reference",
-    "bounds_from_widths",
+    "Reference",
+    "VehicleLimits",
     "bounds_from_map",
+    "bounds_from_widths",
+    "closed_curvature",
+    "lap_time",
     "min_curvature_line",
     "min_curvature_raceline",
+    "plot_raceline",
+    "prepare_reference",
+    "raceline_from_centerline",
     "spline_raceline",
     "velocity_profile",
-    "lap_time",
-    "closed_curvature",
     "wall_clearance",
-    "plot_raceline",
-    "CAR_WIDTH",
 ]
 
 CAR_WIDTH = 0.31  # m, F1TENTH car width (the paper's vehicle)
@@ -456,12 +458,16 @@ def bounds_from_map(ref: Reference, occ_map, need: float, edt: np.ndarray | None
 
 
 def _curvature_terms(p, k1, k2):
-    """Curvature at the knots of the uniform spline through p and d kappa / d(x'', y'')."""
+    """Curvature at the knots of the uniform spline through p and its partial derivatives
+    d kappa / d(x', y', x'', y'')."""
     d1 = k1 @ p
     d2 = k2 @ p
-    q15 = (d1[:, 0] ** 2 + d1[:, 1] ** 2) ** 1.5
+    q = d1[:, 0] ** 2 + d1[:, 1] ** 2
+    q15 = q**1.5
     kap = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / q15
-    return kap, -d1[:, 1] / q15, d1[:, 0] / q15
+    ga = d2[:, 1] / q15 - 3.0 * kap * d1[:, 0] / q
+    gb = -d2[:, 0] / q15 - 3.0 * kap * d1[:, 1] / q
+    return kap, (ga, gb, -d1[:, 1] / q15, d1[:, 0] / q15)
 
 
 def _shift(n: int, k: int) -> sp.csr_matrix:
@@ -470,53 +476,60 @@ def _shift(n: int, k: int) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(n), (i, (i + k) % n)), shape=(n, n))
 
 
-def _solve_mincurv_qp(nrm, kap, gc, gd, lo, hi, kappa_max=None, ridge=1e-7):
+def _solve_mincurv_qp(nrm, kap, grads, lo, hi, kappa_max=None, ridge=1e-7, length_weight=0.0, h=1.0):
     """One linearised minimum-curvature QP, solved sparse with Clarabel (interior point).
 
-    Variables z = [a, Mx, My], each (N,): a the lateral shifts along nrm, Mx, My the changes
-    of the knot second derivatives, tied to a by the periodic (1, 4, 1) spline system
-    A3 Mx = B2 (nx * a), A3 My = B2 (ny * a) (B2 = 6 * second difference). With the first
-    derivatives frozen the curvature is k = kap + gc * Mx + gd * My. Objective:
-    sum k^2 / sum kap^2 + ridge |a|^2; box lo <= a <= hi; optional |k| <= kappa_max.
-    Every row has at most 6 non-zeros, so the KKT system factorises in O(N).
-    Returns (a, k).
+    Variables z = [a, Mx, My, k], each (N,): a the lateral shifts along nrm (right > 0), Mx,
+    My the changes of the knot second derivatives, tied to a by the periodic (1, 4, 1)
+    spline system A3 Mx = B2 (nx * a), A3 My = B2 (ny * a) (B2 = 6 * second difference),
+    and k the linearised curvature k = kap + ga dx' + gb dy' + gc Mx + gd My with the
+    first-derivative changes dx' = C1 (nx * a) - S Mx / 12 (C1 central difference / 2,
+    S = shift(+1) - shift(-1)). Objective, with the points equally spaced by h [m]:
+    (h sum k^2 + length_weight * dL) / (h sum kap^2) + ridge |a|^2 with the linearised length
+    change dL = h sum(kap * a). Box lo <= a <= hi; optional |k| <= kappa_max. Every row has at
+    most 10 non-zeros, so the KKT system factorises in O(N). Returns (a, k).
     """
     import clarabel
 
     n = len(kap)
+    ga, gb, gc, gd = grads
     sm, spl = _shift(n, -1), _shift(n, 1)
     eye = sp.identity(n, format="csr")
     a3 = sm + 4.0 * eye + spl
     b2 = 6.0 * (sm - 2.0 * eye + spl)
+    c1 = 0.5 * (spl - sm)
+    sd = spl - sm
+    nx, ny = sp.diags(nrm[:, 0]), sp.diags(nrm[:, 1])
     zero = sp.csr_matrix((n, n))
+    g_a = sp.diags(ga) @ c1 @ nx + sp.diags(gb) @ c1 @ ny
+    g_x = sp.diags(gc) - sp.diags(ga) @ sd / 12.0
+    g_y = sp.diags(gd) - sp.diags(gb) @ sd / 12.0
     blocks = [
-        sp.hstack([-b2 @ sp.diags(nrm[:, 0]), a3, zero]),
-        sp.hstack([-b2 @ sp.diags(nrm[:, 1]), zero, a3]),
+        sp.hstack([-b2 @ nx, a3, zero, zero]),
+        sp.hstack([-b2 @ ny, zero, a3, zero]),
+        sp.hstack([-g_a, -g_x, -g_y, eye]),
     ]
-    b = [np.zeros(n), np.zeros(n)]
-    box = sp.hstack([eye, zero, zero])
+    b = [np.zeros(n), np.zeros(n), kap]
+    box = sp.hstack([eye, zero, zero, zero])
     blocks += [box, -box]
     b += [hi, -lo]
     ineq = 2 * n
     if kappa_max is not None:
-        kb = sp.hstack([zero, sp.diags(gc), sp.diags(gd)])
+        kb = sp.hstack([zero, zero, zero, eye])
         blocks += [kb, -kb]
-        b += [kappa_max - kap, kappa_max + kap]
+        b += [np.full(n, kappa_max), np.full(n, kappa_max)]
         ineq += 2 * n
     A = sp.vstack(blocks).tocsc()
-    scale = 2.0 / max(float(np.sum(kap**2)), 1e-12)
-    gcd = sp.diags(scale * gc * gd)
-    P = sp.bmat([[2.0 * ridge * eye, None, None],
-                 [None, sp.diags(scale * gc * gc), gcd],
-                 [None, gcd, sp.diags(scale * gd * gd)]]).tocsc()
-    q = np.concatenate([np.zeros(n), scale * gc * kap, scale * gd * kap])
+    ssum = max(float(np.sum(kap**2)), 1e-12)
+    P = sp.block_diag([2.0 * ridge * eye, 1e-12 * eye, 1e-12 * eye, (2.0 / ssum) * eye]).tocsc()
+    q = np.concatenate([length_weight * kap / ssum, np.zeros(3 * n)])
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.max_iter = 200
     settings.tol_gap_abs = settings.tol_gap_rel = 1e-7
     settings.iterative_refinement_enable = False  # same answer here, 40% faster
     solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), q, A, np.concatenate(b),
-                                    [clarabel.ZeroConeT(2 * n), clarabel.NonnegativeConeT(ineq)], settings)
+                                    [clarabel.ZeroConeT(3 * n), clarabel.NonnegativeConeT(ineq)], settings)
     res = solver.solve()
     status = str(res.status)
     x = np.asarray(res.x, dtype=np.float64)
@@ -524,7 +537,7 @@ def _solve_mincurv_qp(nrm, kap, gc, gd, lo, hi, kappa_max=None, ridge=1e-7):
         if kappa_max is not None and "Infeasible" in status:
             raise RacelineError(f"no line within the bounds keeps |kappa| <= {kappa_max} 1/m ({status})")
         raise RacelineError(f"QP solver (Clarabel) failed: {status}")
-    return np.clip(x[:n], lo, hi), kap + gc * x[n:2 * n] + gd * x[2 * n:]
+    return np.clip(x[:n], lo, hi), x[3 * n:]
 
 
 def _resample_closed(xy: np.ndarray, spacing: float):
@@ -592,25 +605,24 @@ def _lipschitz_cap(b: np.ndarray, dstep: float) -> np.ndarray:
     for _ in range(2):
         for i in range(1, 2 * n):
             j, jp = i % n, (i - 1) % n
-            if out[j] > out[jp] + dstep:
-                out[j] = out[jp] + dstep
+            out[j] = min(out[j], out[jp] + dstep)
         for i in range(2 * n - 2, -1, -1):
             j, jn = i % n, (i + 1) % n
-            if out[j] > out[jn] + dstep:
-                out[j] = out[jn] + dstep
+            out[j] = min(out[j], out[jn] + dstep)
     return out
 
 
 def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max: float | None = None,
                        iters_min: int = 3, max_iter: int = 40, tol_kappa: float = 0.01,
                        tol_step: float = 0.005, start: np.ndarray | None = None,
+                       linearisation: str = "frozen", length_weight: float = 0.0,
                        verbose: bool = False):
     """Iterative minimum-curvature QP (Heilmeier et al. 2019) inside a corridor.
 
     The corridor is the band between the curves ref.p + lo * ref.n and ref.p + hi * ref.n
     (lo <= 0 <= hi, [m]). Each iteration: the current line (equally spaced, spacing ~ref.h)
     gets lateral bounds by casting its normals onto the two corridor curves; the QP with the
-    curvature linearised at the current line (first derivatives frozen) gives shifts a; the
+    curvature linearised at the current line gives shifts a (see `linearisation`); the
     first `iters_min - 1` steps are damped (a * k / iters_min); the new line is re-splined
     and resampled at equal spacing. Stops after `iters_min` iterations once the
     linearisation error max|kappa_lin - kappa| <= tol_kappa [1/m] and the largest shift
@@ -618,8 +630,19 @@ def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max
     shifts stop shrinking (a 2-cycle on a nearly flat stretch), the steps are halved and a
     proximal term grows; neither changes the fixed point. `start` (M, 2): a closed line to
     start from instead of ref.p (no damping then).
+
+    linearisation: "frozen" (Heilmeier / TUM: only x'', y'' vary, the first derivatives stay
+    at the current line's) or "full" (the exact first-order change of kappa, tangent
+    included). The frozen model misses that moving outward in a bend lowers kappa (it sees
+    kappa grow like (R + d) / R), so its fixed point is shorter than the true minimum of
+    sum kappa^2 ds: on a ring it converges to the innermost circle, "full" to the outermost
+    one. On the racetracks the frozen line is the faster one (it matches the shipped TUM
+    racelines); "full" gives the geometric minimum-curvature line. length_weight [1/m^2]
+    adds length_weight * (lap length) to the objective (0: pure curvature).
     Returns (points (N, 2) of the final line, info dict: iterations, lin_error, max_step).
     """
+    if linearisation not in ("frozen", "full"):
+        raise RacelineError(f"linearisation must be 'frozen' or 'full', got {linearisation!r}")
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
     nn = len(ref.p)
@@ -640,8 +663,11 @@ def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max
     ridge, relax, prev = 1e-7, 1.0, np.inf
     for it in range(1, max_iter + 1):
         k1, k2 = _spline_matrices(len(p))
-        kap, gc, gd = _curvature_terms(p, k1, k2)
-        a, k_lin = _solve_mincurv_qp(nrm, kap, gc, gd, cur_lo, cur_hi, kappa_max, ridge=ridge)
+        kap, grads = _curvature_terms(p, k1, k2)
+        if linearisation == "frozen":
+            grads = (np.zeros_like(kap), np.zeros_like(kap), grads[2], grads[3])
+        a, k_lin = _solve_mincurv_qp(nrm, kap, grads, cur_lo, cur_hi, kappa_max, ridge=ridge,
+                                     length_weight=length_weight, h=h)
         f = min(1.0, it / damp_iters) * relax
         step = f * a
         r = p + step[:, None] * nrm
@@ -728,7 +754,8 @@ class RacelineResult:
 def min_curvature_raceline(centerline: np.ndarray, occ_map=None, *, vehicle_width: float = CAR_WIDTH,
                            margin: float = 0.05, spacing: float = 0.25, step: float = 0.2,
                            limits: VehicleLimits = RACETRACKS_LIMITS, kappa_max: float | None = None,
-                           smooth: float = 0.0, edt: np.ndarray | None = None,
+                           smooth: float = 0.3, edt: np.ndarray | None = None,
+                           linearisation: str = "frozen", length_weight: float = 0.0,
                            repair_iters: int = 3, verbose: bool = False) -> RacelineResult:
     """Centerline (N, 4) [x, y, w_right, w_left] -> minimum-curvature raceline with speeds.
 
@@ -737,7 +764,8 @@ def min_curvature_raceline(centerline: np.ndarray, occ_map=None, *, vehicle_widt
     see `wall_clearance`), else the widths. If the final line dips below the clearance
     between knots, the corridor is narrowed there and the IQP continued (repair_iters).
     spacing [m]: optimisation point spacing; step [m]: output spacing; kappa_max [1/m]:
-    optional curvature bound; smooth [m]: centerline pre-smoothing (see prepare_reference).
+    optional curvature bound; smooth [m]: centerline pre-smoothing (see prepare_reference);
+    linearisation / length_weight: see min_curvature_line ("frozen" = Heilmeier's IQP).
     """
     t0 = time.perf_counter()
     if not (vehicle_width >= 0 and margin >= 0):
@@ -766,7 +794,8 @@ def min_curvature_raceline(centerline: np.ndarray, occ_map=None, *, vehicle_widt
     iters = 0
     line = None
     for rep in range(repair_iters + 1):
-        line, info = min_curvature_line(ref, lo, hi, kappa_max=kappa_max, start=line, verbose=verbose)
+        line, info = min_curvature_line(ref, lo, hi, kappa_max=kappa_max, start=line, verbose=verbose,
+                                        linearisation=linearisation, length_weight=length_weight)
         iters += info["iterations"]
         s, pts, psi, kap, length = spline_raceline(line, step=step)
         mid = 0.5 * (pts + np.roll(pts, -1, axis=0))
@@ -808,6 +837,11 @@ def min_curvature_raceline(centerline: np.ndarray, occ_map=None, *, vehicle_widt
         solve_s=time.perf_counter() - t0, iterations=iters, lin_error=float(info["lin_error"]))
 
 
+def raceline_from_centerline(centerline: np.ndarray, occ_map=None, **kwargs) -> np.ndarray:
+    """(M, 7) [s, x, y, psi, kappa, vx, ax] open-loop raceline; see min_curvature_raceline."""
+    return min_curvature_raceline(centerline, occ_map, **kwargs).raceline
+
+
 def _nearest_knots(r: np.ndarray, q: np.ndarray) -> np.ndarray:
     from scipy.spatial import cKDTree
 
@@ -826,7 +860,8 @@ def _width_clearance(ref: Reference, pts: np.ndarray) -> np.ndarray:
 
 def plot_raceline(path: str | Path, raceline: np.ndarray, occ_map=None, centerline: np.ndarray | None = None,
                   title: str = "", dpi: int = 110) -> None:
-    """PNG: free space (grey), centerline (dashed), walls from widths, raceline coloured by speed."""
+    """PNG: free space (light) and walls (dark) of the map, centerline (dashed), walls from the
+    widths when there is no map, raceline coloured by speed [m/s]."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -847,7 +882,10 @@ def plot_raceline(path: str | Path, raceline: np.ndarray, occ_map=None, centerli
         c = _check_centerline(centerline)
         cc = np.vstack([c, c[:1]])
         ax.plot(cc[:, 0], cc[:, 1], "--", color="0.45", lw=0.7, label="centerline")
-        ref = prepare_reference(c, spacing=max(0.05, np.median(np.hypot(*np.diff(c[:, :2], axis=0).T))))
+    if centerline is not None and occ_map is None:  # walls from the widths (the map shows its own)
+        c = _check_centerline(centerline)
+        ref = prepare_reference(c, spacing=max(0.05, float(np.median(np.hypot(*np.diff(c[:, :2], axis=0).T)))),
+                                smooth=0.2)
         for sign, w in ((1, ref.w_right), (-1, ref.w_left)):
             wall = ref.p + sign * w[:, None] * ref.n
             wall = np.vstack([wall, wall[:1]])

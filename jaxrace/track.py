@@ -249,7 +249,7 @@ def load_track(
         else:
             from jaxrace.raceline import raceline_from_centerline
 
-            raceline = raceline_from_centerline(centerline, **(raceline_kwargs or {}))
+            raceline = raceline_from_centerline(centerline, occ_map=m, **(raceline_kwargs or {}))
             write_raceline_csv(cached_race, raceline)
     if centerline is None:
         centerline = np.concatenate(

@@ -80,7 +80,7 @@ def write_centerline_csv(path: str | Path, centerline: np.ndarray) -> None:
 def read_raceline_csv(path: str | Path) -> np.ndarray:
     """(M, 7) [s, x, y, psi, kappa, vx, ax] as an open loop: the closing row is dropped.
 
-    The lap length is `s[-1] + |p[0] - p[-1]|` of the open loop (see `raceline_length`).
+    The lap length is `s[-1] + |p[0] - p[-1]|` of the open loop.
     """
     path = Path(path)
     arr = _load(path, ";", 7, "raceline")

@@ -1,19 +1,27 @@
 """Train a self-play PPO racing policy with a live progress bar, CSV metrics and checkpoints.
 
     python scripts/train.py --preset quick|cpu|gpu [--track NAME|PATH ...] [--out DIR]
-                            [--set key=value ...] [--resume DIR] [--eval EPISODES]
+                            [--set key=value ...] [--resume DIR] [--eval EPISODES] [--fused]
 
-The host loop calls one ahead-of-time compiled `train_chunk(state) -> (state, metrics)` of
-Config.chunk_updates updates at a time; after each chunk it appends one CSV row per update to
-DIR/metrics.csv, updates the tqdm bar and writes DIR/checkpoint (atomically). At the end it
-writes DIR/curves.png, times the rollout and learning phases as separately jitted functions to
-split the run time between them, optionally evaluates against a 1.5 m/s pure-pursuit car, and
-prints as its LAST line one JSON object (agent_steps_per_s, rollout_s, update_s, final_return,
-checkpoint, ...).
+The host loop calls `train_chunk(state) -> (state, metrics)` for Config.chunk_updates updates at
+a time. By default a chunk runs the rollout and the learning phase of each update as two
+ahead-of-time compiled programs, timed apart (rollout_s / update_s are exact sums). With
+--fused a chunk is ONE compiled lax.scan of all its updates (no host round trip per update) and
+the phase split comes from a separate measurement at the end. After each chunk the script
+appends one CSV row per update to DIR/metrics.csv, updates the tqdm bar and writes
+DIR/checkpoint (atomically). At the end it writes DIR/curves.png, optionally evaluates car 0
+against a 1.5 m/s pure-pursuit car starting 2-8 m ahead, and prints as its LAST line one JSON
+object (agent_steps_per_s, rollout_s, update_s, final_return, checkpoint, ...).
+
+Config.max_minutes > 0 sets a wall-clock budget (from the start, compile included): after the
+first chunk the script fixes the number of updates that fit and anneals the LR to 0 there (the
+horizon is a traced HyperParams leaf, saved in checkpoints; no recompile).
 
 --resume DIR continues from DIR/checkpoint bit-for-bit as an uninterrupted run with the same
-seed would (only chunk_updates / num_updates may be changed with --set). Ctrl-C saves the last
-completed chunk's state and exits (code 130); a non-finite loss stops training, reports the
+seed would (only chunk_updates / num_updates / max_minutes may be changed with --set; a larger
+num_updates re-targets the LR anneal to the new end; the budget is not re-applied). Ctrl-C saves the last
+chunk's state (the running chunk is finished first; a second Ctrl-C abandons it) and exits
+(code 130); a non-finite loss stops training, reports the
 update and keeps the last good checkpoint (code 3).
 """
 
@@ -23,6 +31,8 @@ import argparse
 import csv
 import json
 import math
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -31,7 +41,7 @@ import jax
 import numpy as np
 
 from jaxrace import checkpoint as ckpt
-from jaxrace.config import Config, ConfigError, parse_overrides
+from jaxrace.config import Config, ConfigError, enable_compilation_cache, parse_overrides
 
 LIVE_KEYS = ("return", "laps", "overtakes", "collisions")
 
@@ -52,7 +62,13 @@ def parse_args(argv=None):
                     help="evaluate vs a pure-pursuit car at the end (0: off)")
     ap.add_argument("--eval-time", type=float, default=None, help="s per eval episode")
     ap.add_argument("--eval-speed", type=float, default=1.5, help="m/s of the eval opponent")
-    ap.add_argument("--no-timing", action="store_true", help="skip the rollout/update split")
+    ap.add_argument("--fused", action="store_true",
+                    help="run each chunk as ONE jitted scan of updates (rollout_s / update_s "
+                         "then come from a separate measurement at the end)")
+    ap.add_argument("--no-timing", action="store_true",
+                    help="with --fused: skip the end-of-run rollout/update measurement")
+    ap.add_argument("--max-updates", type=int, default=None,
+                    help="stop (with a checkpoint) after this many updates in this invocation")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     ap.add_argument("--no-plot", action="store_true")
     return ap.parse_args(argv)
@@ -78,7 +94,7 @@ def _ckpt_dir(p: Path) -> Path:
 
 
 def write_rows(path: Path, rows: list[dict], keep_until: int | None = None):
-    """Append metric rows to a CSV (rewriting it if columns change or rows must be dropped)."""
+    """Append metric rows to a CSV (rewritten atomically; rows past keep_until dropped)."""
     old = []
     if path.is_file() and path.stat().st_size:
         with path.open() as f:
@@ -86,10 +102,12 @@ def write_rows(path: Path, rows: list[dict], keep_until: int | None = None):
     if keep_until is not None:
         old = [r for r in old if int(r["update"]) <= keep_until]
     cols = list(dict.fromkeys([k for r in old[:1] + rows for k in r]))
-    with path.open("w", newline="") as f:
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
         w.writerows(old + rows)
+    os.replace(tmp, path)
 
 
 def plot_curves(csv_path: Path, png_path: Path):
@@ -146,6 +164,13 @@ def measure_phases(ppo, state, reps: int = 3) -> dict:
     return {"rollout_per_update_s": t_ro, "learn_per_update_s": t_le}
 
 
+def _set_horizon(state, updates: int):
+    """The state with its LR-anneal horizon (a traced HyperParams leaf) set to `updates`."""
+    leaf = state.hparams.anneal_updates
+    new = jax.device_put(np.float32(updates), leaf.sharding)
+    return state.replace(hparams=state.hparams.replace(anneal_updates=new))
+
+
 def final_return(rows: list[dict]) -> float | None:
     vals = [float(r["return"]) for r in rows if r.get("return") not in (None, "", "nan")]
     vals = [v for v in vals if math.isfinite(v)]
@@ -157,6 +182,7 @@ def final_return(rows: list[dict]) -> float | None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    enable_compilation_cache()
     try:
         cfg, resume_dir = build_config(args)
     except (ConfigError, ckpt.CheckpointError) as e:
@@ -179,6 +205,8 @@ def main(argv=None) -> int:
         if resume_dir.parent != out and (resume_dir.parent / "metrics.csv").is_file():
             csv_path.write_text((resume_dir.parent / "metrics.csv").read_text())
         write_rows(csv_path, [], keep_until=meta["update"])
+        if cfg.num_updates != meta["config"]["num_updates"]:  # extended: anneal to the new end
+            state = _set_horizon(state, cfg.num_updates)
     else:
         state = jax.jit(ppo.init)(jax.random.PRNGKey(cfg.seed))
         if csv_path.exists():
@@ -189,11 +217,34 @@ def main(argv=None) -> int:
         f"steps, {cfg.num_updates} updates, env split (scripted, pool, self) per device "
         f"{cfg.env_split()}, devices {cfg.num_devices}")
 
-    chunk_jit = jax.jit(ppo.train_chunk, static_argnums=1)
-    compiled = {}
     t0 = time.perf_counter()
-    k0 = min(cfg.chunk_updates, max(cfg.num_updates - done, 1))
-    compiled[k0] = chunk_jit.lower(state, k0).compile()
+    phase_s = {"rollout": 0.0, "learn": 0.0}
+    if args.fused:  # one program of k updates per call
+        chunk_jit = jax.jit(ppo.train_chunk, static_argnums=1)
+        compiled = {}
+        k0 = min(cfg.chunk_updates, max(cfg.num_updates - done, 1))
+        compiled[k0] = chunk_jit.lower(state, k0).compile()
+
+        def run_chunk(state, k):
+            if k not in compiled:
+                compiled[k] = chunk_jit.lower(state, k).compile()
+            return compiled[k](state)
+    else:  # rollout and learning as two programs, timed apart, k of each per chunk
+        ro, le = ppo.timing_fns()
+        ro_c = jax.jit(ro).lower(state).compile()
+        le_c = jax.jit(le).lower(*jax.eval_shape(ro, state)).compile()
+
+        def run_chunk(state, k):
+            ms = []
+            for _ in range(k):
+                t_a = time.perf_counter()
+                mid = jax.block_until_ready(ro_c(state))
+                t_b = time.perf_counter()
+                state, m = jax.block_until_ready(le_c(*mid))
+                phase_s["rollout"] += t_b - t_a
+                phase_s["learn"] += time.perf_counter() - t_b
+                ms.append(m)
+            return state, jax.tree.map(lambda *x: np.stack(x), *jax.device_get(ms))
     compile_s = time.perf_counter() - t0
     log(f"compiled in {compile_s:.1f} s")
 
@@ -205,13 +256,26 @@ def main(argv=None) -> int:
                    file=sys.stderr)
     run_s, interrupted, nonfinite, last = 0.0, False, None, {}
     rows_all: list[dict] = []
+    saved_phase = dict(phase_s)
+    stop_at = cfg.num_updates if args.max_updates is None else min(
+        cfg.num_updates, done + args.max_updates)
+    # First Ctrl-C: finish the running chunk, save, exit. A second one aborts that chunk.
+    stop = {"requested": False}
+
+    def on_sigint(signum, frame):
+        if stop["requested"]:
+            raise KeyboardInterrupt
+        stop["requested"] = True
+        log("\nCtrl-C: stopping after the current chunk (Ctrl-C again to stop now)")
+
+    budget = cfg.max_minutes * 60.0 if (cfg.max_minutes > 0 and not resume_dir) else 0.0
+    prev_handler = signal.signal(signal.SIGINT, on_sigint)
     try:
-        while done < cfg.num_updates:
-            k = min(cfg.chunk_updates, cfg.num_updates - done)
-            if k not in compiled:
-                compiled[k] = chunk_jit.lower(state, k).compile()
+        while done < stop_at and not stop["requested"]:
+            k = min(cfg.chunk_updates, stop_at - done)
             t0 = time.perf_counter()
-            new_state, m = compiled[k](state)
+            saved_phase = dict(phase_s)
+            new_state, m = run_chunk(state, k)
             m = jax.device_get(m)
             dt = time.perf_counter() - t0
             bad = ~(np.isfinite(m["loss"]) & np.isfinite(m["grad_norm"]))
@@ -219,9 +283,8 @@ def main(argv=None) -> int:
                 nonfinite = done + int(np.argmax(bad)) + 1
                 log(f"\nnon-finite loss at update {nonfinite}; stopping, last good checkpoint "
                     f"is at update {done}")
+                phase_s.update(saved_phase)
                 break
-            run_s += dt
-            state = new_state
             rows = []
             for i in range(k):
                 u = done + i + 1
@@ -229,9 +292,20 @@ def main(argv=None) -> int:
                        "wall_s": round(time.perf_counter() - t_start, 3)}
                 row.update({key: float(v[i]) for key, v in m.items()})
                 rows.append(row)
-            done += k
-            rows_all += rows
             write_rows(csv_path, rows)
+            run_s += dt
+            state, done = new_state, done + k
+            rows_all += rows
+            if budget and len(rows_all) == k:  # fix the horizon from the measured speed
+                left = budget - (time.perf_counter() - t_start) - (90.0 if args.eval else 15.0)
+                fit = done + max(int(left / (dt / k)), 0)
+                if fit < stop_at:
+                    stop_at = fit
+                    state = _set_horizon(state, stop_at)
+                    log(f"\nmax_minutes={cfg.max_minutes}: training ends (LR annealed) at update "
+                        f"{stop_at}")
+                    if bar is not None:
+                        bar.total = stop_at
             ckpt.save_checkpoint(ck_path, state, cfg, {"wall_s": time.perf_counter() - t_start})
             for key in LIVE_KEYS:
                 vals = m[key][np.isfinite(m[key])]
@@ -246,11 +320,18 @@ def main(argv=None) -> int:
                                 ovt=f"{last.get('overtakes', float('nan')):.2f}",
                                 col=f"{last.get('collisions', float('nan')):.2f}")
     except KeyboardInterrupt:
+        stop["requested"] = True
+        phase_s.update(saved_phase)
+    finally:
+        signal.signal(signal.SIGINT, prev_handler)
+    if stop["requested"] and nonfinite is None and done < stop_at:
         interrupted = True
+        done = int(np.asarray(state.update))
+        rows_all = [r for r in rows_all if r["update"] <= done]
         if bar is not None:
             bar.close()
             bar = None
-        log(f"\ninterrupted: saving the state after update {done}")
+        log(f"interrupted: saving the state after update {done}")
         ckpt.save_checkpoint(ck_path, state, cfg, {"interrupted": True})
     if bar is not None:
         bar.close()
@@ -280,7 +361,10 @@ def main(argv=None) -> int:
                 result["plot"] = str(out / "curves.png")
             except Exception as e:  # a plot must never lose a run's result
                 log(f"plot failed: {e}")
-    if not interrupted and nonfinite is None and not args.no_timing and n_run:
+    if not args.fused and n_run:
+        result["rollout_s"] = round(phase_s["rollout"], 3)
+        result["update_s"] = round(phase_s["learn"], 3)
+    elif not interrupted and nonfinite is None and not args.no_timing and n_run:
         ph = measure_phases(ppo, state)
         frac = ph["rollout_per_update_s"] / (ph["rollout_per_update_s"]
                                              + ph["learn_per_update_s"])

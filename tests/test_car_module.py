@@ -13,8 +13,14 @@ import numpy as np
 import pytest
 
 from jaxrace import obs_layout as OL
-from jaxrace.inference import (FAST_NP, Driver, ObservationBuilder, Policy, resample_closed_np,
-                               scan_angles_ok)
+from jaxrace.inference import (
+    FAST_NP,
+    Driver,
+    ObservationBuilder,
+    Policy,
+    resample_closed_np,
+    scan_angles_ok,
+)
 from jaxrace.observation import build_observation, project
 
 REPO = Path(__file__).resolve().parents[1]
@@ -156,12 +162,24 @@ def test_fast_namespace_matches_numpy(ring):
 
 
 def test_observation_matches_env(rollout, ring):
-    """Rebuild every car's obs from the simulated state + raw scan: <= 1e-5 of the env's."""
+    """Rebuild every car's obs from the simulated state + raw scan: <= 1e-5 of the env's.
+
+    One known exception: the heading-error slot uses the heading of the raceline segment under
+    s, which jumps at vertices; when s lies exactly on one (projection clipped to a segment
+    end), XLA's fused float32 index arithmetic and numpy's may pick neighbouring segments.
+    Such steps may differ there by one segment's heading change (ds kappa / pi), nowhere else.
+    """
     ts, _ = ring
     r = rollout
-    bs = [ObservationBuilder(np.asarray(ts.line_xy[0]), float(ts.length[0]),
-                             angle_min=ANGLE_MIN, angle_increment=ANGLE_INC) for _ in range(2)]
+    line, length = np.asarray(ts.line_xy[0]), float(ts.length[0])
+    ds = length / len(line)
+    jump = np.abs(np.diff(np.unwrap(np.arctan2(*np.diff(np.concatenate([line, line[:1]]),
+                                                        axis=0).T[::-1])))).max() / np.pi
+    bs = [ObservationBuilder(line, length, angle_min=ANGLE_MIN, angle_increment=ANGLE_INC)
+          for _ in range(2)]
     err = s_err = lat_err = 0.0
+    flips = 0
+    h = OL.EGO_ERR[0] + 1
     for t in range(STEPS):
         if not r["valid"][t]:
             for b in bs:
@@ -171,10 +189,17 @@ def test_observation_matches_env(rollout, ring):
             o = bs[i].build(r["scan"][t, i], r["pose"][t, i], _body_vel(r["x"][t, i]),
                             r["prev"][t, i], r["pose"][t, j], _body_vel(r["x"][t, j]))
             assert o.shape == (OL.OBS_SIZE,) and o.dtype == np.float32
-            err = max(err, float(np.abs(o - r["obs"][t, i]).max()))
+            d = np.abs(o - r["obs"][t, i])
+            frac = (r["s"][t, i] / ds) % 1.0
+            if d[h] > 1e-5 and min(frac, 1 - frac) < 1e-3:
+                assert d[h] <= jump + 1e-5
+                flips += 1
+                d[h] = 0.0
+            err = max(err, float(d.max()))
             s_err = max(s_err, abs(bs[i].s_ego - r["s"][t, i]))
             lat_err = max(lat_err, abs(bs[i].lat_ego - r["lat"][t, i]))
     assert err <= 1e-5 and s_err <= 1e-4 and lat_err <= 1e-5, (err, s_err, lat_err)
+    assert flips <= 0.01 * 2 * STEPS
 
 
 def test_act_matches_jax_policy(policy_setup, rollout):
@@ -217,16 +242,35 @@ def test_windowed_projection_and_fallback(ring):
     line = np.asarray(ts.line_xy[0])
     length = float(ts.length[0])
     b = ObservationBuilder(line, length)
-    th = np.linspace(0.0, 4 * np.pi, 300)
+    rng = np.random.default_rng(4)
+    th = np.linspace(0.0, 4 * np.pi, 400)
     for k, a in enumerate(th):
-        xy = np.array([[6.3 * np.cos(a), 6.3 * np.sin(a)]], np.float32)
-        s, lat = b.project(xy, (0,))
-        sg, latg, _ = project(np, b.line_xy, b.length, xy)
-        assert s[0] == pytest.approx(sg[0], abs=1e-4) and lat[0] == pytest.approx(latg[0])
+        r = 6.0 + rng.uniform(-1.0, 1.0)
+        x, y = np.float32(r * np.cos(a)), np.float32(r * np.sin(a))
+        c = b._idx[0]
+        s, lat = b.project(x, y, 0)
+        xy = np.array([x, y], np.float32)
+        if c is None:
+            want = project(np, b.line_xy, b.length, xy)
+        else:  # the scalar twin is bit-identical to observation.project's windowed search
+            want = project(np, b.line_xy, b.length, xy, np.asarray(c), b.window)
+        assert (s, lat, b._idx[0]) == (float(want[0]), float(want[1]), int(want[2]))
+        sg, latg, _ = project(np, b.line_xy, b.length, xy)  # and agrees with the global one
+        assert s == pytest.approx(float(sg), abs=1e-9) and lat == pytest.approx(float(latg))
+    # points exactly on vertices and on the wrap (s = 0), where rounding matters most
+    for i in (0, 1, 511, 1023):
+        for off in (0.0, 0.3, -0.3):
+            p = line[i] * (1 + off / 6)
+            b.reset()
+            b.project(*line[(i + 3) % len(line)], 0)
+            s, lat = b.project(p[0], p[1], 0)
+            want = project(np, b.line_xy, b.length, p.astype(np.float32),
+                           np.asarray((i + 3) % len(line)), b.window)
+            assert (s, lat) == (float(want[0]), float(want[1]))
     # a jump to the far side of the ring (relocalisation): the global fallback finds it
-    xy = np.array([[-6.0, 0.0]], np.float32)
-    s, lat = b.project(xy, (0,))
-    assert s[0] == pytest.approx(length / 2, abs=0.05) and abs(lat[0]) < 1e-3
+    b.project(6.0, 0.0, 0)
+    s, lat = b.project(-6.0, 0.0, 0)
+    assert s == pytest.approx(length / 2, abs=0.05) and abs(lat) < 1e-3
 
 
 def test_race_gap_unwraps_over_time(ring):

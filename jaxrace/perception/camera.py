@@ -47,6 +47,7 @@ class CameraParams:
     car_width: float = 0.31
     car_height: float = 0.2
     pixel_sigma: float = 2.0             # std of each box edge [px]
+    center_sigma: float = 0.0            # extra std of the box's horizontal position [px]
     miss_prob: float = 0.05              # probability that a visible car is not detected
     false_positive_rate: float = 0.02    # probability of a spurious box when none is detected
     depth_dropout: float = 0.1           # probability of no depth (the YOLO range is repeated)
@@ -63,6 +64,8 @@ class CameraParams:
             raise ValueError("CameraParams FOVs must be in (0, 180) degrees")
         if self.width <= 0 or self.height <= 0:
             raise ValueError("CameraParams image size must be positive")
+        if self.pixel_sigma < 0 or self.center_sigma < 0:
+            raise ValueError("CameraParams pixel_sigma and center_sigma must be >= 0")
         if len(self.mount) != 4:
             raise ValueError(f"CameraParams.mount must be (x, y, z, yaw), got {self.mount!r}")
 
@@ -215,7 +218,8 @@ def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None
     """One camera frame: the detection of the opponent at ``pose`` or None.
 
     The visible opponent is detected with probability ``1 - miss_prob``: its true box with
-    ``pixel_sigma`` noise on each edge, ``r_yolo`` from the height model ``abc`` (default
+    ``pixel_sigma`` noise on each edge (and a common horizontal shift of ``center_sigma``),
+    ``r_yolo`` from the height model ``abc`` (default
     :func:`default_range_model`), bearing from the box centre, depth along the bearing ray to
     the near face plus noise, replaced by ``r_yolo`` with probability ``depth_dropout``. With no
     detection, a false positive (random box) is returned with probability
@@ -226,6 +230,8 @@ def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None
     box = true_bbox(pose, p) if visible else None
     if box is not None and rng.random() >= p.miss_prob:
         nb = np.asarray(box) + p.pixel_sigma * rng.standard_normal(4)
+        if p.center_sigma > 0:
+            nb[[0, 2]] += p.center_sigma * rng.standard_normal()
         nb[2] = max(nb[2], nb[0] + 1.0)
         nb[3] = max(nb[3], nb[1] + 1.0)
         nb = tuple(float(v) for v in nb)

@@ -407,7 +407,7 @@ def evaluate_log(log: PoseLog, s: PoseSettings = REAL_CAR, rows=None, smoother=F
 
 # --------------------------------------------------------------------------- calibration
 def sensor_fit(log: PoseLog, s: PoseSettings = REAL_CAR, use=None,
-               lidar_mount: str = "full") -> dict:
+               lidar_mount="full", camera_mount=None) -> dict:
     """Least-squares calibration of the sensor models against ground truth (rows with
     ground truth; LiDAR rows more than 0.5 m off are outliers and excluded):
 
@@ -420,13 +420,20 @@ def sensor_fit(log: PoseLog, s: PoseSettings = REAL_CAR, use=None,
       0.5 m are excluded as detector failures; the filter gates those).
 
     ``use``: optional boolean row mask (fit on those rows only); ``lidar_mount``: ``"full"``
-    (x, y, yaw) or ``"yaw"`` (rotation only, the LiDAR at the base origin).
+    (x, y, yaw), ``"yaw"`` (rotation only, the LiDAR at the base origin) or a known
+    ``(x, y, yaw)`` (not fitted); ``camera_mount``: a known ``(x, y, yaw)`` (not fitted; the
+    bearing noise is still the residual RMS) or None (fit x and yaw).
     Returns a dict of PoseSettings fields.
     """
     from scipy.optimize import least_squares, minimize
 
-    if lidar_mount not in ("full", "yaw"):
-        raise ValueError(f"lidar_mount must be 'full' or 'yaw', got {lidar_mount!r}")
+    fixed_lidar = not isinstance(lidar_mount, str)
+    if fixed_lidar and len(lidar_mount) != 3:
+        raise ValueError(f"lidar_mount must be 'full', 'yaw' or (x, y, yaw), got {lidar_mount!r}")
+    if not fixed_lidar and lidar_mount not in ("full", "yaw"):
+        raise ValueError(f"lidar_mount must be 'full', 'yaw' or (x, y, yaw), got {lidar_mount!r}")
+    if camera_mount is not None and len(camera_mount) != 3:
+        raise ValueError(f"camera_mount must be None or (x, y, yaw), got {camera_mount!r}")
     g = log.has_gt if use is None else (log.has_gt & np.asarray(use, bool))
     li = np.flatnonzero(g & log.is_lidar)
     z, p = log.lidar[li], log.gt[li]
@@ -434,23 +441,32 @@ def sensor_fit(log: PoseLog, s: PoseSettings = REAL_CAR, use=None,
     z, p = z[li_in], p[li_in]
 
     def lres(m):
-        m = m if lidar_mount == "full" else (0.0, 0.0, m[0])
+        m = tuple(lidar_mount) if fixed_lidar else (m if lidar_mount == "full"
+                                                   else (0.0, 0.0, m[0]))
         return (U.to_sensor_frame(p, m) - z).ravel()
 
-    ml = least_squares(lres, np.zeros(3 if lidar_mount == "full" else 1)).x
+    if fixed_lidar:
+        ml = tuple(lidar_mount)
+    else:
+        ml = least_squares(lres, np.zeros(3 if lidar_mount == "full" else 1)).x
     lsig = float(np.sqrt(np.mean(lres(ml) ** 2)))
-    ml = ml if lidar_mount == "full" else (0.0, 0.0, ml[0])
+    if not fixed_lidar:
+        ml = ml if lidar_mount == "full" else (0.0, 0.0, ml[0])
 
     ci = np.flatnonzero(g & log.is_camera)
     pc, th = log.gt[ci], log.theta[ci]
 
     def bres(q):
-        m = (q[0], 0.0, q[1])
+        m = tuple(camera_mount) if camera_mount is not None else (q[0], 0.0, q[1])
         qq = U.to_sensor_frame(pc, m)
         return U.wrap_angle(np.arctan2(qq[:, 1], qq[:, 0]) - th)
 
-    qb = least_squares(bres, np.zeros(2)).x
-    cm = (float(qb[0]), 0.0, float(qb[1]))
+    if camera_mount is None:
+        qb = least_squares(bres, np.zeros(2)).x
+        cm = (float(qb[0]), 0.0, float(qb[1]))
+    else:
+        qb = None
+        cm = tuple(float(v) for v in camera_mount)
     bsig = float(np.sqrt(np.mean(bres(qb) ** 2)))
     rc = np.hypot(*U.to_sensor_frame(pc, cm).T)
     rd = np.array([depth_is_valid(a, b, s) for a, b in zip(log.rgb[ci], log.depth[ci])])

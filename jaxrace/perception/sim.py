@@ -45,8 +45,9 @@ Units: m, rad, s throughout. Needs numpy; JAX only for the rollouts, scipy for t
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -78,17 +79,19 @@ __all__ = [
     "summarize",
 ]
 
+EGO_MOTION = ("none", "world", "corotating")
 LIDAR_ANGLE_MIN = -2.35            # first beam of the 1080-beam scan [rad]
 LIDAR_ANGLE_INC = 4.7 / 1079       # beam increment [rad]
 
 # Camera on the simulated car: 0.15 m ahead of the base, 0.12 m up, looking forward; noise like
-# the real car's (YOLO range std ~0.15 m at 2 m, depth std 0.03 + 0.004 d^2).
+# the real car's calibration (settings.REAL_CAR): YOLO range std ~0.1-0.2 m at 2-3 m (box edges
+# 3 px), bearing std ~0.012 rad (box centre jitter 5 px), depth std 0.045 + 0.004 d^2 m.
 SIM_CAMERA = C.CameraParams(
-    mount=(0.15, 0.0, 0.12, 0.0), pixel_sigma=3.0, miss_prob=0.05, false_positive_rate=0.02,
-    depth_dropout=0.1, depth_sigma0=0.03, depth_sigma_r2=0.004)
+    mount=(0.15, 0.0, 0.12, 0.0), pixel_sigma=3.0, center_sigma=5.0, miss_prob=0.05,
+    false_positive_rate=0.02, depth_dropout=0.1, depth_sigma0=0.045, depth_sigma_r2=0.004)
 
 # ``a / (h + b) + c`` [m from px] for SIM_CAMERA: fit_sim_range_model(SIM_CAMERA, seed=0).
-SIM_RANGE_MODEL = (183.73175, 13.030909, 0.077824)
+SIM_RANGE_MODEL = (227.67041, 23.753362, -0.27493861)
 
 
 @dataclass(frozen=True)
@@ -112,7 +115,7 @@ class SimConfig:
     range_model: tuple = SIM_RANGE_MODEL
     output_rate: float = 10.0         # filter output / scoring rate [Hz]
     odom_noise: tuple = (0.02, 0.02)  # odometry noise std (speed [m/s], yaw rate [rad/s])
-    ego_motion: bool = True           # compensate ego motion with odometry (else process noise)
+    ego_motion: str = "corotating"    # odometry use: "none" | "world" | "corotating" (below)
     occlusion: bool = True            # the camera does not see through walls
     detector: D.DetectorParams = D.DetectorParams(max_missing=2)
     control_dt: float = 0.05          # env control period (dt 0.01 x 5 substeps) [s]
@@ -133,6 +136,9 @@ class SimConfig:
                                  f"got {getattr(self, name)!r}")
         if self.gap_band[0] < 0.8:
             raise ValueError("SimConfig.gap_band must stay >= 0.8 m (the cars would touch)")
+        if self.ego_motion not in EGO_MOTION:
+            raise ValueError(f"SimConfig.ego_motion must be one of {EGO_MOTION}, "
+                             f"got {self.ego_motion!r}")
         if self.lidar_noise < 0 or min(self.odom_noise) < 0:
             raise ValueError("noise levels must be >= 0")
         if len(self.range_model) != 3:
@@ -149,11 +155,12 @@ class SimConfig:
 # 30 episodes on Spielberg, disjoint from the study's seeds); process noise chosen by hand on
 # those episodes (see the module notes in calibrate_sim_settings).
 SIM_SETTINGS = REAL_CAR.replace(
-    q_acc=0.5, v0_sigma=0.7, q_pos=1e-4, bias_states=False,
-    lidar_mount=(0.05, 0.0, 0.0), lidar_sigma=0.03, lidar_can_init=False,
-    camera_mount=(0.15, 0.0, 0.0), yolo_bias=0.0, yolo_sigma0=0.02, yolo_sigma_r2=0.035,
-    depth_offset=0.28, depth_sigma0=0.03, depth_sigma_r2=0.005, bearing_sigma=0.01,
-    max_rejections=5, lost_timeout=4.0)
+    q_acc=0.5, q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
+    lost_timeout=4.0,
+    lidar_mount=(0.070476, 0.0020605, -0.0015256), lidar_sigma=0.010984,
+    camera_mount=(0.15, 0.0, 0.0), bearing_sigma=0.013145, depth_offset=0.29318,
+    depth_sigma0=0.042025, depth_sigma_r2=0.0033834, yolo_bias=0.0062441,
+    yolo_sigma0=0.040483, yolo_sigma_r2=0.018026)
 
 
 def default_track() -> str:
@@ -233,24 +240,24 @@ def sensor_ticks(t, rate: float, phase: float = 0.0):
 
 
 # --------------------------------------------------------------------------- camera model fit
-def fit_sim_range_model(cam: C.CameraParams = SIM_CAMERA, seed: int = 0, n: int = 600) -> tuple:
-    """Fit ``r = a / (h + b) + c`` (box height h [px] -> range from the camera to the opponent
-    centre [m]) on ``n`` noisy simulated boxes: ranges 0.6-5 m, bearings within 80 % of the
-    half FOV, relative yaw within +-0.6 rad (a car seen mostly from behind, as when following)."""
+def fit_sim_range_model(episodes: list, cfg: SimConfig = SimConfig(), seed: int = 0) -> tuple:
+    """Fit the paper's ``r = a / (h + b) + c`` (box height h [px] -> range from the camera to
+    the opponent centre [m]) on simulated samples: every camera frame of ``episodes`` where
+    the opponent is visible, its true box with the camera's pixel noise, against the true
+    range (a calibration drive with ground truth, as done on the real car)."""
     rng = np.random.default_rng(seed)
+    cam = cfg.camera
     hs, ds = [], []
-    mx, my = cam.mount[0], cam.mount[1]
-    half = math.radians(cam.hfov_deg) / 2
-    for _ in range(n):
-        r = rng.uniform(0.6, 5.0)
-        b = rng.uniform(-0.8, 0.8) * half
-        pose = (mx + r * math.cos(b), my + r * math.sin(b), b + rng.uniform(-0.6, 0.6))
-        box = C.true_bbox(pose, cam)
-        if box is None:
-            continue
-        nb = np.asarray(box) + cam.pixel_sigma * rng.standard_normal(4)
-        hs.append(nb[3] - nb[1])
-        ds.append(r)
+    for ep in episodes:
+        gt = relative_pose(ep.ego, ep.opp)
+        for k in np.flatnonzero(sensor_ticks(ep.t, cfg.camera_rate, 0.0)):
+            box = C.true_bbox(tuple(gt[k]), cam)
+            if box is None or (cfg.occlusion and not visible_in_scan(ep.scan[k], gt[k],
+                                                                     cfg.lidar_offset)):
+                continue
+            nb = np.asarray(box) + cam.pixel_sigma * rng.standard_normal(4)
+            hs.append(nb[3] - nb[1])
+            ds.append(math.hypot(gt[k, 0] - cam.mount[0], gt[k, 1] - cam.mount[1]))
     return C.fit_range_model(hs, ds)
 
 
@@ -370,9 +377,12 @@ class OpponentEstimator:
     """
 
     def __init__(self, settings: PoseSettings = SIM_SETTINGS, cfg: SimConfig = SimConfig(),
-                 seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.5):
-        if max_age <= 0 or max_pos_std <= 0:
-            raise ValueError("max_age and max_pos_std must be > 0")
+                 seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.5,
+                 heading_sigma: float = 0.1, heading_min_speed: float = 0.5):
+        if max_age <= 0 or max_pos_std <= 0 or heading_sigma <= 0:
+            raise ValueError("max_age, max_pos_std and heading_sigma must be > 0")
+        self.heading_sigma = heading_sigma
+        self.heading_min_speed = heading_min_speed
         self.s = settings
         self.cfg = cfg
         self.seed = seed
@@ -383,6 +393,7 @@ class OpponentEstimator:
     def reset(self, seed: int | None = None) -> None:
         """Forget the track (call at every episode start)."""
         self.state = U.init_state(self.s)
+        self.n_ambiguous = 0
         self.odom = None        # odometry pose at the track's time
         self.rng = np.random.default_rng(self.seed if seed is None else seed)
         self._next = None       # closed loop: next LiDAR / camera times
@@ -395,18 +406,30 @@ class OpponentEstimator:
     def initialized(self) -> bool:
         return bool(self.state.initialized)
 
-    def _ego(self, odom):
-        if not self.cfg.ego_motion or self.odom is None or odom is None:
-            return None
-        return relative_pose(self.odom, odom)
+    def _moved(self, odom):
+        """``(state, ego)`` to hand to the tracker for the ego frame of odometry pose ``odom``
+        (see :data:`EGO_MOTION`)."""
+        mode = self.cfg.ego_motion
+        if mode == "none" or self.odom is None or odom is None:
+            return self.state, None
+        d = relative_pose(self.odom, odom)
+        if mode == "world":
+            return self.state, d
+        c, s = math.cos(d[2]), math.sin(d[2])
+        R = np.array([[c, s], [-s, c]])
+        x = np.array(self.state.x, float)
+        x[:2] = R @ (x[:2] - d[:2])
+        T = np.eye(len(x))
+        T[:2, :2] = R
+        return self.state._replace(x=x, P=T @ np.asarray(self.state.P) @ T.T), None
 
     def _step(self, ev: L.Event, odom, ego_vel):
-        ego = self._ego(odom)
-        self.state, _, _, info = U.tracker_step(self.state, ev.t, ev.sensor, ev.Z, ev.valid,
+        state, ego = self._moved(odom)
+        self.state, _, _, info = U.tracker_step(state, ev.t, ev.sensor, ev.Z, ev.valid,
                                                 ev.mask, self.s, ego)
         if odom is not None:
             self.odom = np.asarray(odom, float)
-        if bool(info.reinit) and self.cfg.ego_motion and ego_vel is not None:
+        if bool(info.reinit) and self.cfg.ego_motion != "none" and ego_vel is not None:
             # with ego-motion compensation the velocity state is the opponent's own velocity
             # (ego frame): start it at the ego's (a car ahead on the same line), not at rest
             x = np.array(self.state.x, float)
@@ -414,11 +437,57 @@ class OpponentEstimator:
             self.state = self.state._replace(x=x)
         return info
 
-    def lidar_step(self, t: float, centres, odom=None, ego_vel=None):
+    def lidar_step(self, t: float, centres, odom=None, ego_vel=None, yaws=None):
         """Process one LiDAR detector output: candidate centres (K, 2) [m, LiDAR frame] at
         time ``t`` [s]; ``odom`` the odometry pose, ``ego_vel`` the ego body velocity (vx, vy)
-        [m/s] (initialises the track's velocity). Returns the tracker's StepInfo."""
-        return self._step(L.lidar_event(t, centres), odom, ego_vel)
+        [m/s] (initialises the track's velocity), ``yaws`` (K,) the boxes' yaw (mod pi) [rad].
+
+        Wall-lock guard: when two or more candidates fall inside the gate of an established
+        track, the scan is ambiguous (the car beside a wall piece) and is not used
+        (``self.n_ambiguous`` counts these). After an accepted update the chosen box's yaw
+        (if given, and the track moves faster than ``heading_min_speed``) updates the direction
+        of the velocity (:meth:`heading_update`). Returns the tracker's StepInfo.
+        """
+        centres = np.asarray(centres, float).reshape(-1, 2)
+        if self.initialized and len(centres) > 1 and self._ambiguous(t, centres, odom):
+            self.n_ambiguous += 1
+            centres, yaws = centres[:0], None
+        info = self._step(L.lidar_event(t, centres), odom, ego_vel)
+        if yaws is not None and bool(info.accepted) and self.cfg.ego_motion != "none":
+            yaw = float(np.asarray(yaws, float)[int(info.index)]) + self.s.lidar_mount[2]
+            self.heading_update(yaw)
+        return info
+
+    def _ambiguous(self, t, centres, odom) -> bool:
+        state, ego = self._moved(odom)
+        x, P = U.tracker_predict(state, t, self.s, ego)
+        m = self.s.lidar_mount
+        c, s = math.cos(m[2]), math.sin(m[2])
+        R = np.array([[c, s], [-s, c]])
+        S = R @ P[:2, :2] @ R.T + self.s.lidar_sigma ** 2 * np.eye(2)
+        y = centres - U.to_sensor_frame(x[:2], m)
+        d2 = np.sum(y * np.linalg.solve(S, y.T).T, axis=1)
+        return int(np.sum(d2 <= self.s.lidar_gate)) >= 2
+
+    def heading_update(self, yaw: float) -> bool:
+        """Kalman update of the velocity direction ``atan2(vy, vx)`` with a box yaw [rad, base
+        frame, mod pi; the sign nearest the current velocity is taken], std
+        ``heading_sigma``, gated at 1-dof 99 %. Only for moving tracks. Returns whether used."""
+        x = np.asarray(self.state.x, float)
+        if math.hypot(x[2], x[3]) < self.heading_min_speed:
+            return False
+        vdir = math.atan2(x[3], x[2])
+        z = yaw + math.pi * round((vdir - yaw) / math.pi)
+        am = np.array([True])
+        hx = lambda sig: np.arctan2(sig[:, 3], sig[:, 2])[:, None]  # noqa: E731
+        s = self.s
+        xn, Pn, inf = U.ukf_update(x, np.asarray(self.state.P), np.array([z]), hx,
+                                   np.array([[self.heading_sigma ** 2]]), s.alpha, s.beta,
+                                   s.kappa, am)
+        if not float(inf.d2) <= 6.63:
+            return False
+        self.state = self.state._replace(x=xn, P=0.5 * (Pn + Pn.T))
+        return True
 
     def camera_step(self, t: float, det: C.CameraDetection | None, odom=None, ego_vel=None):
         """Process one camera frame (a detection or None) at ``t`` [s]; StepInfo."""
@@ -430,7 +499,8 @@ class OpponentEstimator:
         if not self.initialized:
             n = U.state_dim(self.s)
             return np.full(n, np.nan), np.full((n, n), np.nan)
-        return U.tracker_predict(self.state, t, self.s, self._ego(odom))
+        state, ego = self._moved(odom)
+        return U.tracker_predict(state, t, self.s, ego)
 
     def ok(self, t: float, P) -> bool:
         """Trustworthy: initialised, an accepted update within ``max_age`` s and position std
@@ -439,9 +509,11 @@ class OpponentEstimator:
                 and bool(np.sqrt(max(P[0, 0], P[1, 1])) <= self.max_pos_std))
 
     def detect(self, scan):
-        """LiDAR detector on one full scan: candidate centres (K, 2) [m, LiDAR frame]."""
+        """LiDAR detector on one full scan: candidate centres (K, 2) [m] and yaws (K,) [rad,
+        mod pi], LiDAR frame."""
         dets = D.detect_cars(scan, LIDAR_ANGLE_MIN, LIDAR_ANGLE_INC, self.cfg.detector)
-        return np.array([d.centre for d in dets], float).reshape(-1, 2)
+        return (np.array([d.centre for d in dets], float).reshape(-1, 2),
+                np.array([d.yaw for d in dets], float))
 
     def simulate_camera(self, rel, scan=None):
         """One simulated camera frame of the opponent at ``rel`` (x, y, yaw, base frame);
@@ -457,7 +529,7 @@ class OpponentEstimator:
 
         ``scan`` (1080,) the ego's full scan [m]; ``ego_pose`` (3,) world [x, y, yaw] (also the
         odometry); ``ego_vel`` (3,) ego body [vx, vy, yaw rate] (needed only with
-        ``cfg.ego_motion=False``); ``opp_pose`` (3,) the TRUE opponent world pose, used only to
+        ``cfg.ego_motion="none"``); ``opp_pose`` (3,) the TRUE opponent world pose, used only to
         simulate the camera (None: LiDAR only). The LiDAR / camera fire at their configured
         rates from the first call on. Returns ``(opp_pose_world (3,), opp_vel_body (3,), ok)``:
         [x, y, yaw] [m, rad] and [vx, vy, yaw rate] in the opponent's body frame [m/s, rad/s];
@@ -473,7 +545,8 @@ class OpponentEstimator:
         if t + 1e-9 >= self._next[0]:
             self._next[0] += 1.0 / self.cfg.lidar_rate * max(
                 1, math.floor((t + 1e-9 - self._next[0]) * self.cfg.lidar_rate) + 1)
-            self.lidar_step(t, self.detect(scan), ego_pose, ego_vel)
+            cen, yaws = self.detect(scan)
+            self.lidar_step(t, cen, ego_pose, ego_vel, yaws)
         if opp_pose is not None and t + 1e-9 >= self._next[1]:
             self._next[1] += 1.0 / self.cfg.camera_rate * max(
                 1, math.floor((t + 1e-9 - self._next[1]) * self.cfg.camera_rate) + 1)
@@ -487,7 +560,7 @@ class OpponentEstimator:
         c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
         Rm = np.array([[c, -s], [s, c]])
         p_w = ego_pose[:2] + Rm @ x[:2]
-        if self.cfg.ego_motion:
+        if self.cfg.ego_motion != "none":
             v_w = Rm @ x[2:4]
         else:
             ev = np.zeros(3) if ego_vel is None else np.asarray(ego_vel, float)
@@ -591,13 +664,13 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
     cm = settings.camera_mount
     rec = {k: [] for k in ("ot", "ox", "og", "lt", "lp", "lg", "lr", "yt", "yp", "yr", "yg",
                            "dt", "dp", "dr", "dg")}
-    cnt = {"lidar_events": 0, "lidar_used": 0, "lidar_wrong": 0, "lidar_with_opponent": 0,
+    cnt = {"lidar_ambiguous": 0, "lidar_events": 0, "lidar_used": 0, "lidar_wrong": 0, "lidar_with_opponent": 0,
            "camera_events": 0, "camera_true": 0, "camera_fp": 0, "camera_used": 0}
     for k in range(T):
         t = float(ep.t[k])
         if lt[k]:
-            cen = est.detect(ep.scan[k])
-            info = est.lidar_step(t, cen, odom[k], ovel[k])
+            cen, yaws = est.detect(ep.scan[k])
+            info = est.lidar_step(t, cen, odom[k], ovel[k], yaws)
             cnt["lidar_events"] += 1
             base = U.from_sensor_frame(cen, lm) if len(cen) else cen
             if _nearest(base, gt[k])[1] <= 0.5:
@@ -635,6 +708,8 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
             rec["ot"].append(t)
             rec["ox"].append(x[:2])
             rec["og"].append(gt[k, :2])
+
+    cnt["lidar_ambiguous"] = est.n_ambiguous
 
     def arr(key, w=2):
         return np.array(rec[key], float).reshape(-1, w) if w else np.array(rec[key], float)
@@ -731,17 +806,21 @@ def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = Si
 
 
 # --------------------------------------------------------------------------- calibration
-def calibrate_sim_settings(episodes=30, track: str | None = None,
+def calibrate_sim_settings(episodes=20, track: str | None = None,
                            cfg: SimConfig = SimConfig(), seed: int = 1000,
                            base: PoseSettings = SIM_SETTINGS) -> tuple:
     """Fit the sensor models of the simulated car as the real car was calibrated
     (:func:`logs.sensor_fit` against ground truth) on calibration episodes (``episodes``: a
     count simulated with ``seed`` -- use one not used for scoring -- or a list of
     :class:`Episode`). LiDAR rows: the candidate nearest the truth (if within 0.5 m); camera
-    rows: true detections. Process noise (``q_acc``, ``q_pos``) is not fitted. Returns
-    ``(settings, fit)``."""
+    rows: true detections (with the range model first refitted on these episodes by
+    :func:`fit_sim_range_model`). The mounts are the known ones of ``cfg``. Process noise
+    (``q_acc``, ``q_pos``) is not fitted. Returns ``(settings, fit)``; ``fit["range_model"]``
+    is the ``(a, b, c)`` to put in ``SimConfig.range_model``."""
     eps = simulate_episodes(episodes, track, cfg, seed) if isinstance(episodes, int) \
         else list(episodes)
+    abc = fit_sim_range_model(eps, cfg, seed)
+    cfg = dataclasses.replace(cfg, range_model=abc)
     rows = []
     for i, ep in enumerate(eps):
         rng = np.random.default_rng(seed + i)
@@ -752,7 +831,7 @@ def calibrate_sim_settings(episodes=30, track: str | None = None,
         for k in range(len(ep.t)):
             t = ep.t[k] + 100.0 * i
             if lt[k]:
-                cen = est.detect(ep.scan[k])
+                cen, _ = est.detect(ep.scan[k])
                 base_c = U.from_sensor_frame(cen, (cfg.lidar_offset, 0, 0)) if len(cen) else cen
                 j, d = _nearest(base_c, gt[k])
                 if d <= 0.5:
@@ -766,8 +845,15 @@ def calibrate_sim_settings(episodes=30, track: str | None = None,
     log = L.PoseLog(path="sim", t=a[:, 1], flag=a[:, 0].astype(int), lidar=a[:, 2:4],
                     rgb=a[:, 4], depth=a[:, 5], theta=a[:, 6], cam_yaw=np.zeros(len(a)),
                     gt=a[:, 7:9], gt_yaw=a[:, 9], paper_ukf=np.zeros((len(a), 2)))
-    fit = L.sensor_fit(log, base, lidar_mount="full")
-    return base.replace(**fit), fit
+    # the camera mount is known by construction (bearings of a car mostly straight ahead do
+    # not pin its x down); the LiDAR "mount" is fitted in full, as on the real car: it also
+    # absorbs the detector's bias (the near edge of a cluster, a minimum over noisy returns,
+    # lies ~2 sigma_r too close)
+    fit = L.sensor_fit(log, base, lidar_mount="full",
+                       camera_mount=(cfg.camera.mount[0], cfg.camera.mount[1],
+                                     cfg.camera.mount[3]))
+    fit["range_model"] = abc
+    return base.replace(**{k: v for k, v in fit.items() if k != "range_model"}), fit
 
 
 # --------------------------------------------------------------------------- plot
