@@ -58,6 +58,10 @@ class EnvConfig:
     lidar_refine_fraction: float = 0.25
     projection_window: int = 24  # raceline points searched on each side of the last projection
     collision_spacing: float = 0.05  # m between footprint test points
+    # sensor noise (LiDAR noise and dropout, odometry noise) is drawn only when this is True;
+    # the amounts are params (EnvParams.lidar_noise_std, Randomization), but drawing zeros for
+    # thousands of beams per step costs about a tenth of a step on CPU
+    sensor_noise: bool = False
 
     def __post_init__(self):
         if self.num_agents < 1:
@@ -170,7 +174,36 @@ class RaceEnv:
         return OL.OBS_SIZE
 
     def default_params(self, tracks: TrackSet, **overrides) -> EnvParams:
-        return EnvParams(tracks=tracks, **overrides)
+        """EnvParams for `tracks` with keyword overrides, checked against this env's config."""
+        unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(EnvParams)})
+        if unknown:
+            raise ValueError(f"unknown EnvParams field(s): {', '.join(unknown)}")
+        params = EnvParams(tracks=tracks, **overrides)
+        self.check_params(params)
+        return params
+
+    def check_params(self, params: EnvParams) -> None:
+        """Host-side sanity checks of concrete params (raises ValueError naming the problem)."""
+        import numpy as np
+
+        def nonzero(x):
+            try:
+                return bool(np.any(np.asarray(x) != 0))
+            except Exception:  # traced values cannot be checked here
+                return False
+
+        r = params.randomization
+        noise = [params.lidar_noise_std, r.lidar_noise_std, r.lidar_dropout, r.odom_noise_std]
+        if not self.config.sensor_noise and any(nonzero(x) for x in noise):
+            raise ValueError("sensor noise/dropout is set in EnvParams but EnvConfig.sensor_noise "
+                             "is False, so it would be ignored: use EnvConfig(sensor_noise=True)")
+        try:
+            if np.any(np.asarray(params.speed_max) <= np.asarray(params.speed_min)):
+                raise ValueError("speed_max must be greater than speed_min")
+            if np.any(np.asarray(params.max_time) <= 0) or np.any(np.asarray(params.dt) <= 0):
+                raise ValueError("max_time and dt must be positive")
+        except TypeError:
+            pass
 
     # ------------------------------------------------------------------ reset
 
@@ -285,14 +318,20 @@ class RaceEnv:
                               v.width[i], offset=params.lidar_offset,
                               noise_std=state.lidar_noise, key=kn)
 
-        scans = jax.vmap(one_scan)(jnp.arange(a), jax.random.split(k_noise, a))
-        drop = jax.random.uniform(k_drop, scans.shape) < state.lidar_dropout
-        scans = jnp.where(drop, jnp.inf, scans)
+        noisy = cfg.sensor_noise
+        if noisy:
+            scans = jax.vmap(one_scan)(jnp.arange(a), jax.random.split(k_noise, a))
+            drop = jax.random.uniform(k_drop, scans.shape) < state.lidar_dropout
+            scans = jnp.where(drop, jnp.inf, scans)
+        else:
+            scans = jax.vmap(lambda i: one_scan(i, None))(jnp.arange(a))
         obs_scan = scans if cfg.scan_mode == "obs" else scans[:, :: OL.BEAM_STRIDE]
         x = state.cars.x
         beta, vel = x[:, dynamics.ISLIP], x[:, dynamics.IV]
         body_vel = jnp.stack([vel * jnp.cos(beta), vel * jnp.sin(beta), x[:, dynamics.IYAW_RATE]], -1)
-        noisy_vel = body_vel + state.odom_noise * jax.random.normal(k_odom, body_vel.shape)
+        noisy_vel = body_vel
+        if noisy:
+            noisy_vel = body_vel + state.odom_noise * jax.random.normal(k_odom, body_vel.shape)
         line = ts.line_xy[state.track_id]
         length = ts.length[state.track_id]
         opp = self._nearest_other(pose) if a > 1 else jnp.zeros((a,), jnp.int32)

@@ -70,16 +70,17 @@ class _FastNumpy:
 
     @staticmethod
     def stack(arrays, axis=0):
-        arrs = [np.asarray(a) for a in arrays]
-        shape = arrs[0].shape
-        if all(a.shape == shape for a in arrs):
-            if not shape:
-                return np.array(arrs)
+        try:  # numpy arrays / scalars of one shape (Python numbers have no .shape)
+            shape = arrays[0].shape
+            same = all(a.shape == shape for a in arrays)
+        except AttributeError:
+            same = False
+        if same:
+            if not shape or axis == 0:
+                return np.array(arrays)
             if len(shape) == 1 and axis in (-1, 1):
-                return np.array(arrs).T
-            if axis == 0:
-                return np.array(arrs)
-        return np.stack(arrs, axis)
+                return np.array(arrays).T
+        return np.stack(arrays, axis)
 
     @staticmethod
     def clip(a, lo, hi):

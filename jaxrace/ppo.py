@@ -228,13 +228,20 @@ class PPO:
                                  f"devices exist (on CPU set XLA_FLAGS="
                                  f"--xla_force_host_platform_device_count=N)")
             self.mesh = Mesh(np.asarray(devs[: cfg.num_devices]), (AXIS,))
+        self._collective = self.sharded  # False while tracing per-device shapes
         self.specs = self._state_specs()
         if self.sharded:
-            self.init = self._shard(self._init_local, (P(), P()), self.specs)
+            init = self._shard(self._init_local, (P(), P()), self.specs)
             self.update = self._shard(self._update_local, (self.specs,), (self.specs, P()))
         else:
-            self.init = self._init_local
+            init = self._init_local
             self.update = self._update_local
+
+        def _init(key, hparams: HyperParams | None = None) -> TrainState:
+            """A fresh TrainState (sharded over the mesh when num_devices > 1)."""
+            return init(key, HyperParams.from_config(cfg) if hparams is None else hparams)
+
+        self.init = _init
 
     # ------------------------------------------------------------------ helpers
     def _shard(self, fn, in_specs, out_specs):
@@ -242,10 +249,10 @@ class PPO:
                              check_vma=False)
 
     def _psum(self, x):
-        return jax.lax.psum(x, AXIS) if self.sharded else x
+        return jax.lax.psum(x, AXIS) if self._collective else x
 
     def _local_key(self, key):
-        if self.sharded:
+        if self._collective:
             return jax.random.fold_in(key, jax.lax.axis_index(AXIS))
         return key
 
@@ -303,7 +310,11 @@ class PPO:
                           update=jnp.zeros((), jnp.int32), hparams=hp)
 
     def _state_specs(self):
-        abstract = jax.eval_shape(lambda k: self._init_local(k), jax.random.PRNGKey(0))
+        self._collective = False  # per-device shapes, traced outside shard_map
+        try:
+            abstract = jax.eval_shape(lambda k: self._init_local(k), jax.random.PRNGKey(0))
+        finally:
+            self._collective = self.sharded
         rep = lambda t: jax.tree.map(lambda _: P(), t)  # noqa: E731
         shard = lambda t: jax.tree.map(lambda _: P(AXIS), t)  # noqa: E731
         o = abstract.opp
@@ -335,7 +346,7 @@ class PPO:
 
             def slot(p, nm):
                 d, _ = self.policy(p, nm, o)
-                return d.mean, d.std
+                return d.mean, jnp.broadcast_to(d.std, d.mean.shape)
 
             means, stds = jax.vmap(slot)(opp.pool_params, opp.pool_norm)  # (S, n_pool, A-1, 2)
             j = jnp.arange(self.n_pool)
@@ -485,7 +496,7 @@ class PPO:
             (_, aux), grads = grad_fn(params, data, hp, denom)
             grads = self._psum(grads)
             aux = {k: self._psum(v) for k, v in aux.items()}
-            aux["grad_norm"] = optax.global_norm(grads)
+            aux["grad_norm"] = jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree.leaves(grads)))
             updates, opt_state = self.tx.update(grads, opt_state, params)
             lr = hp.lr
             if cfg.anneal_lr:  # linear to 0 over anneal_updates, per minibatch step

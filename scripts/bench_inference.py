@@ -14,9 +14,11 @@
    steps (p99 alongside). Contended machines read high.
 
 The last line printed is one JSON object with act_us, obs_act_us, max_abs_err_act,
-max_abs_err_obs (and the extras above; max_abs_err_obs_excl_vertex_flips and
-heading_vertex_flips count the rare steps whose heading-error slot differs by one raceline
-segment's heading change because s lies exactly on a vertex -- see the comment in main).
+max_abs_err_obs and extras. max_abs_err_obs seeds each episode's race gap with the env's (the
+env starts race_pos at the nominal spawn arc lengths, mm off the spawn poses' projections) and
+leaves out heading_vertex_flips (steps whose heading-error slot differs by one raceline
+segment's heading change because s lies exactly on a vertex, see main); max_abs_err_obs_raw and
+obs_err_by_slot_raw are the car module as it runs on the car, without either.
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ def simulate(policy: Policy, track: str, envs: int, steps: int, seed: int) -> di
             obs, st2, _, _, info = venv.step(k2, st, a, params)
             return st2, dict(obs=obs[:, 0], scan=info["scan"][:, 0], pose=st2.cars.pose,
                              x=st2.cars.x, s=st2.s[:, 0], prev=st2.prev_action[:, 0],
+                             gap=st2.race_pos[:, 1] - st2.race_pos[:, 0],
                              valid=info["valid"])
 
         return jax.lax.scan(body, st, jax.random.split(key, steps))[1]
@@ -108,29 +111,39 @@ def main(argv=None) -> int:
     if pol.raceline_xy is None:
         ap.error("the policy file has no raceline")
     T, E = rec["obs"].shape[:2]
-    built = np.empty_like(rec["obs"])
-    s_err = 0.0
     v = body_vel(rec["x"])
-    for e in range(E):
-        b = ObservationBuilder.from_policy(pol)
-        for t in range(T):
-            if not rec["valid"][t, e]:
-                b.reset()
-            built[t, e] = b.build(rec["scan"][t, e], rec["pose"][t, e, 0], v[t, e, 0],
-                                  rec["prev"][t, e], rec["pose"][t, e, 1], v[t, e, 1])
-            s_err = max(s_err, abs(b.s_ego - float(rec["s"][t, e])))
-    diff = np.abs(built - rec["obs"])
-    err_obs = float(diff.max())
+
+    def rebuild(seed_gap: bool):
+        """Car 0's obs rebuilt from state + scan; seed_gap: start each episode's race gap at the
+        env's (the env starts race_pos at the nominal spawn arc lengths, not at the projections
+        of the jittered spawn poses, an offset of up to a few mm the car cannot know)."""
+        built = np.empty_like(rec["obs"])
+        s_err = 0.0
+        for e in range(E):
+            b = ObservationBuilder.from_policy(pol)
+            for t in range(T):
+                if t == 0 or not rec["valid"][t, e]:
+                    b.reset(float(rec["gap"][t, e]) if seed_gap else None)
+                built[t, e] = b.build(rec["scan"][t, e], rec["pose"][t, e, 0], v[t, e, 0],
+                                      rec["prev"][t, e], rec["pose"][t, e, 1], v[t, e, 1])
+                s_err = max(s_err, abs(b.s_ego - float(rec["s"][t, e])))
+        return np.abs(built - rec["obs"]), s_err
+
+    diff_raw, s_err = rebuild(False)
+    diff, _ = rebuild(True)
+    by_slot = {k: float(diff_raw[..., lo:hi].max()) for k, (lo, hi) in OL.SLOTS.items()}
     # The heading error (slot 112) uses the heading of the raceline segment under s, which
     # jumps at vertices; when s lies exactly on one (the projection's t clipped to 0/1), the
-    # env's float32 XLA arithmetic and numpy's may pick the two neighbouring segments.
+    # env's fused float32 XLA arithmetic (x / (L / N) evaluated as x * (N / L)) and numpy's
+    # may pick the two neighbouring segments.
     h = OL.EGO_ERR[0] + 1
     ds = float(pol.raceline_length) / len(pol.raceline_xy)
     frac = (rec["s"] / ds) % 1.0
     at_vertex = np.minimum(frac, 1.0 - frac) < 1e-3
     others = np.delete(diff, h, axis=-1).max(-1)
     flip = (diff[..., h] > 1e-5) & at_vertex & (others <= 1e-5)
-    err_obs_excl = float(np.where(flip[..., None], 0.0, diff).max())
+    err_obs = float(np.where(flip[..., None], 0.0, diff).max())
+    err_obs_raw = float(diff_raw.max())
 
     # ---------------------------------------------------------------- parity: actions
     from jaxrace.export import flax_params_from_policy, jax_reference_policy
@@ -145,8 +158,8 @@ def main(argv=None) -> int:
     rnd = (pol.obs_mean + 2.0 * np.sqrt(pol.obs_var) * rng.normal(
         size=(args.random, sim_obs.shape[-1]))).astype(np.float32)
     err_rand = float(np.abs(pol.act_normalized(rnd) - np.asarray(ref(rnd))).max())
-    log(f"parity: obs {err_obs:.2e} ({int(flip.sum())} heading vertex flips; "
-        f"{err_obs_excl:.2e} without), s {s_err:.1e} m, act sim {err_act:.2e}, "
+    log(f"parity: obs {err_obs:.2e} (raw {err_obs_raw:.2e}; {int(flip.sum())} heading vertex "
+        f"flips), s {s_err:.1e} m, act sim {err_act:.2e}, "
         f"act random {err_rand:.2e}")
 
     # ---------------------------------------------------------------- latency (one core)
@@ -195,8 +208,9 @@ def main(argv=None) -> int:
         "max_abs_err_act": err_act,
         "max_abs_err_act_random": err_rand,
         "max_abs_err_obs": err_obs,
-        "max_abs_err_obs_excl_vertex_flips": err_obs_excl,
+        "max_abs_err_obs_raw": err_obs_raw,
         "heading_vertex_flips": int(flip.sum()),
+        "obs_err_by_slot_raw": by_slot,
         "max_abs_err_s_m": s_err,
         "n_sim_obs": len(sim_obs),
         "n_random_obs": int(args.random),

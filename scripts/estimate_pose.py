@@ -1,14 +1,25 @@
 #!/usr/bin/env python
-"""Score the opponent-pose estimator on a real-car log (causal replay), or calibrate it.
+"""Score the opponent-pose estimator on a real-car log (causal replay) or on simulated two-car
+runs, or calibrate it.
 
   python scripts/estimate_pose.py --log FILE.csv [--rows 9:246] [--plot OUT.png] [--smoother] --json
   python scripts/estimate_pose.py --calibrate --log logged_data.csv
+  python scripts/estimate_pose.py --episodes 100 [--track T] [--seed S] [--plot OUT.png] --json
+  python scripts/estimate_pose.py --calibrate --episodes 20 [--seed 1000]
 
 ``--rows A:B``: 1-based data rows, inclusive, as the log README counts them (9:246 = the paper's
 rows, file lines 10-247). The filter is fed every row from the first up to B; rows A..B are
 scored with the estimate right after their own update. The last line printed is one JSON
 object (with --json): {"rmse": {"lidar", "depth", "yolo", "ukf", "paper_ukf"[, "smoother"]}:
 [x, y], "rows", "file"}; "ukf" is always the causal filter, "smoother" the offline RTS pass.
+
+``--episodes N``: N simulated runs (jaxrace.perception.sim: RaceEnv in JAX with full scans, the
+LiDAR detector and the simulated camera at the paper's rates and noise, the UKF with
+jaxrace.perception.sim.SIM_SETTINGS, scored at 10 Hz in the ego frame). ``--track``: a track
+name or map yaml (default: tracks/default, else the shared Spielberg map). The last line (with
+--json) is {"rmse": {"lidar", "depth", "yolo", "ukf"}: [x, y], "track_loss_rate",
+"wrong_cluster_share", "episodes", ...}; see jaxrace.perception.sim.summarize for the
+definitions. ``--calibrate --episodes N`` refits the simulated sensor models instead.
 """
 
 from __future__ import annotations
@@ -19,6 +30,8 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import time
 
 from jaxrace.perception import logs as L
 from jaxrace.perception.settings import CALIBRATED_FIELDS, REAL_CAR
@@ -34,8 +47,13 @@ def _resolve(path: str) -> Path:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--log", required=True, help="UKF_logger CSV (name alone: looked up in "
+    ap.add_argument("--log", default=None, help="UKF_logger CSV (name alone: looked up in "
                     "../shared/reference/real_logs too)")
+    ap.add_argument("--episodes", type=int, default=None,
+                    help="score on this many simulated two-car runs instead of a log")
+    ap.add_argument("--track", default=None, help="--episodes: track name or map yaml")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="--episodes: random seed (default 0; 1000 with --calibrate)")
     ap.add_argument("--rows", default=None, help="A:B, 1-based inclusive data rows to score")
     ap.add_argument("--plot", default=None, help="write a PNG of estimate/sensors/truth")
     ap.add_argument("--smoother", action="store_true", help="also score the offline RTS smoother")
@@ -43,6 +61,12 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate", action="store_true",
                     help="re-run the calibration on this log and print the chosen settings")
     a = ap.parse_args(argv)
+    if (a.log is None) == (a.episodes is None):
+        ap.error("give exactly one of --log FILE.csv or --episodes N")
+    if a.episodes is not None:
+        return _episodes(ap, a)
+    if a.track is not None or a.seed is not None:
+        ap.error("--track and --seed go with --episodes")
     try:
         log = L.read_log(_resolve(a.log))
     except ValueError as e:
@@ -86,6 +110,61 @@ def main(argv=None) -> int:
                                                                    else ())
         out = {"rmse": {k: [round(v, 6) for v in r[k]] for k in keys},
                "rows": ev["rows"], "file": ev["file"]}
+        print(json.dumps(out))
+    return 0
+
+
+def _episodes(ap, a) -> int:
+    """The simulation study (--episodes)."""
+    if a.episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {a.episodes}")
+    if a.rows is not None or a.smoother:
+        ap.error("--rows and --smoother go with --log")
+    from jaxrace.perception import sim as S
+
+    t0 = time.time()
+    if a.calibrate:
+        seed = 1000 if a.seed is None else a.seed
+        s, fit = S.calibrate_sim_settings(a.episodes, a.track, seed=seed)
+        print(f"simulated sensor models fitted on {a.episodes} episodes (seed {seed}, "
+              f"{time.time() - t0:.0f} s):")
+        for k, v in fit.items():
+            print(f"    {k} = {v!r}")
+        if a.json:
+            print(json.dumps({"calibrated": {k: list(v) if isinstance(v, tuple) else v
+                                             for k, v in fit.items()},
+                              "episodes": a.episodes, "seed": seed}))
+        return 0
+    seed = 0 if a.seed is None else a.seed
+    track = a.track or S.default_track()
+    try:
+        summ, kept = S.run_study(a.episodes, track, seed=seed)
+    except (ValueError, OSError) as e:
+        ap.error(str(e))
+    dt = time.time() - t0
+    r, n = summ["rmse"], summ["n"]
+    print(f"{summ['episodes']} simulated episodes on {track} (seed {seed}, {dt:.0f} s; "
+          f"{summ['crashed']} ended early by a crash)")
+    print("RMSE x / y [m], ego frame (single sensors on their own measurements, "
+          "UKF at 10 Hz):")
+    for k in ("lidar", "depth", "yolo", "ukf"):
+        raw = summ["rmse_raw"].get(k)
+        extra = f"   (raw r(cos, sin): {raw[0]:.4f} / {raw[1]:.4f})" if raw else ""
+        print(f"  {k:6s} {r[k][0]:.4f} / {r[k][1]:.4f}   n={n[k]}{extra}")
+    print(f"track loss rate (10 Hz outputs > 0.5 m off) {summ['track_loss_rate']:.4f}, "
+          f"longest loss {summ['max_loss_s']:.1f} s; wrong-cluster share of used LiDAR updates "
+          f"{summ['wrong_cluster_share']:.4f}; mean acquisition {summ['acquisition_s']:.2f} s")
+    if a.plot:
+        S.plot_episode(kept[0], a.plot, f"simulated episode 0 (seed {seed}): estimate vs truth")
+        print(f"plot written to {a.plot}")
+    if a.json:
+        out = {"rmse": {k: [round(v, 6) for v in r[k]] for k in ("lidar", "depth", "yolo", "ukf")},
+               "track_loss_rate": round(summ["track_loss_rate"], 6),
+               "wrong_cluster_share": round(summ["wrong_cluster_share"], 6),
+               "episodes": summ["episodes"],
+               "rmse_raw": {k: [round(v, 6) for v in x] for k, x in summ["rmse_raw"].items()},
+               "max_loss_s": summ["max_loss_s"], "crashed": summ["crashed"], "n": n,
+               "seed": seed, "seconds": round(dt, 1)}
         print(json.dumps(out))
     return 0
 

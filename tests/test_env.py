@@ -229,7 +229,7 @@ def test_batch_two_tracks_and_vmap_params(tmp_path):
 
 def test_randomization_and_full_scan(ring):
     ts, _ = ring
-    env = RaceEnv(EnvConfig(scan_mode="full", lidar_iterations=16))
+    env = RaceEnv(EnvConfig(scan_mode="full", lidar_iterations=16, sensor_noise=True))
     from jaxrace.env import Randomization
 
     params = env.default_params(ts, randomization=Randomization(

@@ -158,7 +158,13 @@ def test_distributions(kind):
         u = d2.sample(jax.random.PRNGKey(2))
         mc = float(-np.mean(np.asarray(d2.log_prob(u))))
         est = float(np.mean(np.asarray(d2.entropy(u))))
-        assert abs(mc - est) < 1e-3  # the same one-sample identity, averaged
+        # exact: H = H[N] + sum_i E[log(1 - tanh(u_i)^2)], by quadrature on a fine grid
+        sd = np.exp(np.asarray(log_std, np.float64))
+        z = np.linspace(-12, 12, 200001)
+        phi = np.exp(-0.5 * z**2) / np.sqrt(2 * np.pi)
+        logdet = np.log(np.cosh(z[:, None] * sd) ** -2.0)
+        exact = gauss_h + float(np.sum(np.trapezoid(phi[:, None] * logdet, z, axis=0)))
+        assert abs(est - exact) < 0.01 and abs(mc - exact) < 0.03
         assert est < gauss_h  # squashing removes entropy
 
 
@@ -167,18 +173,27 @@ def test_distributions(kind):
 
 @pytest.fixture(scope="module")
 def small():
+    """The small config's PPO with its rollout and learning phases jitted (as train.py runs)."""
     cfg = Config(**SMALL)
     ppo = PPO(cfg)
-    chunk = jax.jit(ppo.train_chunk, static_argnums=1)
+    ro, le = ppo.timing_fns()
+    ro, le = jax.jit(ro), jax.jit(le)
+
+    def chunk(state, n):
+        ms = []
+        for _ in range(n):
+            state, m = le(*ro(state))
+            ms.append(jax.device_get(m))
+        return state, {k: np.stack([x[k] for x in ms]) for k in ms[0]}
+
     state0 = jax.jit(ppo.init)(jax.random.PRNGKey(0))
-    return cfg, ppo, chunk, state0
+    return cfg, ppo, chunk, state0, ro
 
 
 def test_first_step_after_init_is_invalid_reset(small):
-    cfg, ppo, _, state0 = small
+    cfg, ppo, _, state0, ro = small
     assert bool(np.all(np.asarray(state0.env_state.done)))
-    ro, _ = ppo.timing_fns()
-    _, traj, last_value, _, _, _ = jax.jit(ro)(state0)
+    _, traj, last_value, _, _, _ = ro(state0)
     valid = np.asarray(traj.valid)
     assert not valid[0].any() and valid[1:].mean() > 0.9
     assert np.isfinite(np.asarray(traj.obs)).all() and np.isfinite(np.asarray(last_value)).all()
@@ -186,12 +201,8 @@ def test_first_step_after_init_is_invalid_reset(small):
 
 
 def test_training_improves_return(small):
-    cfg, ppo, chunk, state = small
-    ms = []
-    for _ in range(cfg.num_updates // 2):
-        state, m = chunk(state, 2)
-        ms.append(jax.device_get(m))
-    m = {k: np.concatenate([x[k] for x in ms]) for k in ms[0]}
+    cfg, ppo, chunk, state, _ = small
+    state, m = chunk(state, cfg.num_updates)
     assert np.all(np.isfinite(m["loss"]))
     first, last = m["reward"][1:8].mean(), m["reward"][-8:].mean()
     assert last > first + 0.02, (first, last)  # per-step scaled reward of the learner rows
@@ -200,8 +211,8 @@ def test_training_improves_return(small):
 
 
 def test_checkpoint_round_trip_and_bitwise_resume(small, tmp_path):
-    cfg, ppo, chunk, state0 = small
-    straight, _ = chunk(*chunk(state0, 2)[:1], 2)
+    cfg, ppo, chunk, state0, _ = small
+    straight, _ = chunk(chunk(state0, 2)[0], 2)
     half, _ = chunk(state0, 2)
     ckpt.save_checkpoint(tmp_path / "ck", half, cfg, {"note": "x"})
     meta = ckpt.load_meta(tmp_path / "ck")
@@ -230,7 +241,7 @@ def test_checkpoint_round_trip_and_bitwise_resume(small, tmp_path):
 
 
 def test_hyperparams_are_traced(small):
-    cfg, ppo, chunk, state0 = small
+    cfg, ppo, chunk, state0, _ = small
     hp = HyperParams.from_config(cfg)
     assert float(hp.rewards.collision) == cfg.rew_collision
     assert float(state0.hparams.lr) == pytest.approx(cfg.lr)

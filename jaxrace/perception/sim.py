@@ -110,6 +110,7 @@ class SimConfig:
     lidar_rate: float = 1.5           # detector output rate [Hz]
     lidar_noise: float = 0.01         # scan range noise std [m]
     lidar_offset: float = 0.05        # LiDAR forward of the base [m]
+    lidar_centre_sigma: float = 0.04  # extra detection error per axis [m] (see module doc)
     camera_rate: float = 2.5          # camera detector rate [Hz]
     camera: C.CameraParams = SIM_CAMERA
     range_model: tuple = SIM_RANGE_MODEL
@@ -139,7 +140,7 @@ class SimConfig:
         if self.ego_motion not in EGO_MOTION:
             raise ValueError(f"SimConfig.ego_motion must be one of {EGO_MOTION}, "
                              f"got {self.ego_motion!r}")
-        if self.lidar_noise < 0 or min(self.odom_noise) < 0:
+        if self.lidar_noise < 0 or min(self.odom_noise) < 0 or self.lidar_centre_sigma < 0:
             raise ValueError("noise levels must be >= 0")
         if len(self.range_model) != 3:
             raise ValueError("SimConfig.range_model must be (a, b, c)")
@@ -155,12 +156,12 @@ class SimConfig:
 # 30 episodes on Spielberg, disjoint from the study's seeds); process noise chosen by hand on
 # those episodes (see the module notes in calibrate_sim_settings).
 SIM_SETTINGS = REAL_CAR.replace(
-    q_acc=0.5, q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
+    q_acc=0.2, q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
     lost_timeout=4.0,
-    lidar_mount=(0.070476, 0.0020605, -0.0015256), lidar_sigma=0.010984,
-    camera_mount=(0.15, 0.0, 0.0), bearing_sigma=0.013145, depth_offset=0.29318,
-    depth_sigma0=0.042025, depth_sigma_r2=0.0033834, yolo_bias=0.0062441,
-    yolo_sigma0=0.040483, yolo_sigma_r2=0.018026)
+    lidar_mount=(0.071444, 0.0042220, -0.0013569), lidar_sigma=0.040547,
+    camera_mount=(0.15, 0.0, 0.0), bearing_sigma=0.012835, depth_offset=0.29066,
+    depth_sigma0=0.039348, depth_sigma_r2=0.0040300, yolo_bias=0.0095658,
+    yolo_sigma0=0.036229, yolo_sigma_r2=0.018627)
 
 
 def default_track() -> str:
@@ -378,9 +379,13 @@ class OpponentEstimator:
 
     def __init__(self, settings: PoseSettings = SIM_SETTINGS, cfg: SimConfig = SimConfig(),
                  seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.5,
-                 heading_sigma: float = 0.1, heading_min_speed: float = 0.5):
+                 heading_sigma: float = 0.1, heading_min_speed: float = 0.5,
+                 reject_inflation: float = 4.0):
         if max_age <= 0 or max_pos_std <= 0 or heading_sigma <= 0:
             raise ValueError("max_age, max_pos_std and heading_sigma must be > 0")
+        if reject_inflation < 1:
+            raise ValueError(f"reject_inflation must be >= 1, got {reject_inflation}")
+        self.reject_inflation = reject_inflation
         self.heading_sigma = heading_sigma
         self.heading_min_speed = heading_min_speed
         self.s = settings
@@ -429,6 +434,15 @@ class OpponentEstimator:
                                                 ev.mask, self.s, ego)
         if odom is not None:
             self.odom = np.asarray(odom, float)
+        if (bool(self.state.initialized) and not bool(info.accepted) and not bool(info.reinit)
+                and bool(np.any(ev.valid)) and self.reject_inflation > 1):
+            # a detection fell outside the gate: the opponent may be manoeuvring (the low
+            # process noise fits steady driving only); widen the kinematic covariance so the
+            # next detection can pull the track back (walls are kept out by the LiDAR
+            # ambiguity check and lidar_can_init=False)
+            P = np.array(self.state.P, float)
+            P[:4, :4] *= self.reject_inflation
+            self.state = self.state._replace(P=P)
         if bool(info.reinit) and self.cfg.ego_motion != "none" and ego_vel is not None:
             # with ego-motion compensation the velocity state is the opponent's own velocity
             # (ego frame): start it at the ego's (a car ahead on the same line), not at rest
@@ -515,6 +529,14 @@ class OpponentEstimator:
         return (np.array([d.centre for d in dets], float).reshape(-1, 2),
                 np.array([d.yaw for d in dets], float))
 
+    def sense_lidar(self, scan):
+        """Simulated LiDAR detector output: :meth:`detect` plus the extra per-detection error
+        ``cfg.lidar_centre_sigma`` (Gaussian, per axis). Returns (centres (K, 2), yaws (K,))."""
+        cen, yaws = self.detect(scan)
+        if self.cfg.lidar_centre_sigma > 0 and len(cen):
+            cen = cen + self.cfg.lidar_centre_sigma * self.rng.standard_normal(cen.shape)
+        return cen, yaws
+
     def simulate_camera(self, rel, scan=None):
         """One simulated camera frame of the opponent at ``rel`` (x, y, yaw, base frame);
         hidden when ``cfg.occlusion`` and the scan shows a wall in front of it."""
@@ -545,7 +567,7 @@ class OpponentEstimator:
         if t + 1e-9 >= self._next[0]:
             self._next[0] += 1.0 / self.cfg.lidar_rate * max(
                 1, math.floor((t + 1e-9 - self._next[0]) * self.cfg.lidar_rate) + 1)
-            cen, yaws = self.detect(scan)
+            cen, yaws = self.sense_lidar(scan)
             self.lidar_step(t, cen, ego_pose, ego_vel, yaws)
         if opp_pose is not None and t + 1e-9 >= self._next[1]:
             self._next[1] += 1.0 / self.cfg.camera_rate * max(
@@ -669,7 +691,7 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
     for k in range(T):
         t = float(ep.t[k])
         if lt[k]:
-            cen, yaws = est.detect(ep.scan[k])
+            cen, yaws = est.sense_lidar(ep.scan[k])
             info = est.lidar_step(t, cen, odom[k], ovel[k], yaws)
             cnt["lidar_events"] += 1
             base = U.from_sensor_frame(cen, lm) if len(cen) else cen
@@ -831,7 +853,7 @@ def calibrate_sim_settings(episodes=20, track: str | None = None,
         for k in range(len(ep.t)):
             t = ep.t[k] + 100.0 * i
             if lt[k]:
-                cen, _ = est.detect(ep.scan[k])
+                cen, _ = est.sense_lidar(ep.scan[k])
                 base_c = U.from_sensor_frame(cen, (cfg.lidar_offset, 0, 0)) if len(cen) else cen
                 j, d = _nearest(base_c, gt[k])
                 if d <= 0.5:

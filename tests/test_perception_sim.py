@@ -1,0 +1,143 @@
+"""Simulated opponent-pose study (jaxrace.perception.sim): sensor streams, fused vs single
+sensors, wall lock, the closed-loop estimator and the --episodes JSON of the script."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxrace.perception import lidar_detect as D
+from jaxrace.perception import sim as S
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = S.SimConfig(duration=12.0)
+N_EP = 3
+
+
+@pytest.fixture(scope="module")
+def episodes(ring_yaml):
+    return S.simulate_episodes(N_EP, str(ring_yaml), CFG, seed=0)
+
+
+@pytest.fixture(scope="module")
+def results(episodes):
+    return [S.process_episode(ep, CFG, seed=i) for i, ep in enumerate(episodes)]
+
+
+def test_sensor_ticks_rate_and_phase():
+    t = np.arange(1, 401) * 0.05  # 20 s at the 20 Hz control rate
+    for rate in (1.0, 1.5, 2.5, 10.0):
+        n = int(S.sensor_ticks(t, rate, 0.1).sum())
+        assert abs(n - rate * 20) <= 1, (rate, n)
+    tick = S.sensor_ticks(t, 2.0, 0.3)
+    assert not tick[t < 0.3 - 1e-9].any() and tick[np.argmin(np.abs(t - 0.3))]
+
+
+def test_simconfig_rejects_bad_input():
+    with pytest.raises(ValueError, match="lidar_rate"):
+        S.SimConfig(lidar_rate=0.0)
+    with pytest.raises(ValueError, match="exceeds the control rate"):
+        S.SimConfig(camera_rate=50.0)
+    with pytest.raises(ValueError, match="ego_motion"):
+        S.SimConfig(ego_motion="odometry")
+    with pytest.raises(ValueError, match="gap_band"):
+        S.SimConfig(gap_band=(0.5, 2.0))
+
+
+def test_breakpoints_split_across_missing_beams():
+    """A far wall return next to a run of no-return beams must not bridge to a near car."""
+    idx = np.r_[np.arange(5), np.arange(30, 45)]  # beams 5..29 returned nothing
+    a = idx * 0.0044
+    r = np.r_[np.full(5, 9.9), np.full(15, 2.7)]
+    pts = np.c_[r * np.cos(a), r * np.sin(a)]
+    joined = D.adaptive_breakpoints(pts, a)
+    split = D.adaptive_breakpoints(pts, a, index=idx, max_missing=2)
+    assert joined[4] == joined[5]  # the plain detector bridges the 25-beam hole
+    assert split[4] != split[5] and len(np.unique(split[5:])) == 1
+
+
+def test_streams_have_configured_rates(episodes, results):
+    for ep, r in zip(episodes, results):
+        dur = ep.t[-1] - ep.t[0] + CFG.control_dt
+        c = r.counts
+        assert abs(c["lidar_events"] - CFG.lidar_rate * dur) <= 1.0
+        assert abs(c["camera_events"] - CFG.camera_rate * dur) <= 1.0
+        assert abs(len(r.out_t) - CFG.output_rate * dur) <= 1.0
+        assert np.allclose(np.diff(r.out_t), 1.0 / CFG.output_rate, atol=1e-3)
+        # the opponent is seen: most LiDAR scans hold it, most camera frames detect it
+        assert c["lidar_with_opponent"] >= 0.7 * c["lidar_events"]
+        assert c["camera_true"] >= 0.7 * c["camera_events"]
+        # ego frame: the opponent is ahead of the ego
+        assert np.all(r.out_gt[:, 0] > 0.5)
+
+
+def test_fused_beats_single_sensors_and_no_wall_lock(results):
+    summ = S.summarize(results, cfg=CFG)
+    rm = summ["rmse"]
+    for k in ("lidar", "depth", "yolo"):
+        for a in (0, 1):
+            assert rm["ukf"][a] < rm[k][a], (k, a, rm)
+    assert summ["wrong_cluster_share"] <= 0.02
+    assert summ["track_loss_rate"] <= 0.02
+    assert summ["n"]["ukf"] >= 0.95 * sum(len(r.out_t) for r in results)
+
+
+def test_closed_loop_estimator_close_to_truth(episodes):
+    ep = episodes[0]
+    pose, vel, ok = S.estimated_opponent_states(ep.t, ep.scan, ep.ego, ep.ego_vel, ep.opp,
+                                                cfg=CFG, seed=3)
+    assert pose.shape == (len(ep.t), 3) and vel.shape == (len(ep.t), 3) and ok.shape == (len(ep.t),)
+    assert np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))
+    assert ok[20:].mean() > 0.9
+    err = np.hypot(*(pose[ok, :2] - ep.opp[ok, :2]).T)
+    assert np.median(err) < 0.1 and np.percentile(err, 95) < 0.3
+    yaw_err = np.abs((pose[ok, 2] - ep.opp[ok, 2] + math.pi) % (2 * math.pi) - math.pi)
+    assert np.median(yaw_err) < 0.15
+    speed_err = np.abs(vel[ok, 0] - np.hypot(ep.opp_vel[ok, 0], ep.opp_vel[ok, 1]))
+    assert np.median(speed_err) < 0.25
+    # step-by-step interface gives the same as the batch helper
+    est = S.OpponentEstimator(cfg=CFG, seed=3)
+    for k in range(40):
+        p, v, o = est.update(ep.t[k], ep.scan[k], ep.ego[k], ep.ego_vel[k], ep.opp[k])
+    assert np.allclose(p, pose[39]) and np.allclose(v, vel[39]) and o == ok[39]
+    with pytest.raises(ValueError, match="ego_poses"):
+        S.estimated_opponent_states(ep.t, ep.scan, ep.ego[:-1])
+
+
+def test_calibration_recovers_known_mounts(episodes):
+    s, fit = S.calibrate_sim_settings(episodes, cfg=CFG, seed=5)
+    assert fit["camera_mount"] == (CFG.camera.mount[0], CFG.camera.mount[1], CFG.camera.mount[3])
+    assert abs(fit["lidar_mount"][0] - CFG.lidar_offset) < 0.05
+    assert 0.02 < fit["lidar_sigma"] < 0.08
+    assert abs(fit["yolo_bias"]) < 0.1 and 0.2 < fit["depth_offset"] < 0.4
+    a, b, c = fit["range_model"]
+    assert a > 0 and np.isfinite(b) and np.isfinite(c)
+    assert s.camera_mount == fit["camera_mount"]
+
+
+def test_script_episodes_json(ring_yaml, tmp_path):
+    png = tmp_path / "run.png"
+    p = subprocess.run([sys.executable, str(REPO / "scripts" / "estimate_pose.py"),
+                        "--episodes", "1", "--track", str(ring_yaml), "--seed", "2", "--json",
+                        "--plot", str(png)],
+                       capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert set(out["rmse"]) == {"lidar", "depth", "yolo", "ukf"}
+    assert all(len(v) == 2 and all(isinstance(x, float) for x in v) for v in out["rmse"].values())
+    assert 0.0 <= out["track_loss_rate"] <= 1.0 and 0.0 <= out["wrong_cluster_share"] <= 1.0
+    assert out["episodes"] == 1
+    assert png.is_file() and png.stat().st_size > 1000
+
+
+def test_script_needs_log_or_episodes():
+    p = subprocess.run([sys.executable, str(REPO / "scripts" / "estimate_pose.py"), "--json"],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert p.returncode == 2 and "exactly one of --log" in p.stderr
