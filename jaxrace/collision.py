@@ -18,7 +18,7 @@ import numpy as np
 
 from jaxrace.track import TrackSet, distance_at
 
-__all__ = ["footprint_points", "corners", "wall_collision", "boxes_overlap", "pairwise_collisions"]
+__all__ = ["boxes_overlap", "corners", "footprint_points", "pairwise_collisions", "wall_collision"]
 
 
 def footprint_points(length: float, width: float, spacing: float) -> np.ndarray:

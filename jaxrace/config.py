@@ -232,8 +232,10 @@ class Config:
 # Presets: "quick" shows learning within minutes on a 2-core laptop; "cpu" targets overtaking a
 # 1.5 m/s pure-pursuit car on a 2-core CPU in ~20 min; "gpu" uses thousands of envs.
 PRESETS: dict[str, dict[str, Any]] = {
-    "test": dict(num_envs=8, num_steps=16, num_updates=4, num_minibatches=2, update_epochs=2,
-                 hidden=(32, 32), chunk_updates=2, max_time=5.0),
+    # CI-sized: the unit tests' config (scripted + pool + self-play envs, small network)
+    "test": dict(num_envs=16, num_steps=16, num_updates=60, num_minibatches=2, update_epochs=4,
+                 hidden=(64, 64), max_time=4.0, lr=1e-3, chunk_updates=2, pursuit_frac=0.25,
+                 pool_frac=0.25, pool_size=2, pool_every=2, anneal_lr=False),
     "quick": dict(num_envs=64, num_steps=32, num_updates=60, num_minibatches=4, update_epochs=4,
                   max_time=15.0, lr=5e-4, chunk_updates=5, pursuit_frac=0.5,
                   opp_speed=(1.0, 2.0)),

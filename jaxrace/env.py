@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxrace import dynamics, lidar, obs_layout as OL
+from jaxrace import dynamics, lidar
+from jaxrace import obs_layout as OL
 from jaxrace.collision import footprint_points, pairwise_collisions, wall_collision
 from jaxrace.dynamics import CarState
 from jaxrace.geometry import wrap_angle
@@ -35,8 +36,15 @@ from jaxrace.observation import build_observation, line_heading_at, line_points_
 from jaxrace.params import VehicleParams
 from jaxrace.track import TrackSet
 
-__all__ = ["EnvConfig", "EnvParams", "RewardWeights", "Randomization", "EnvState", "RaceEnv",
-           "REWARD_TERMS"]
+__all__ = [
+    "REWARD_TERMS",
+    "EnvConfig",
+    "EnvParams",
+    "EnvState",
+    "RaceEnv",
+    "Randomization",
+    "RewardWeights",
+]
 
 REWARD_TERMS = ("velocity", "progress", "overtake", "raceline", "collision", "heading", "smooth")
 
@@ -189,7 +197,7 @@ class RaceEnv:
         def nonzero(x):
             try:
                 return bool(np.any(np.asarray(x) != 0))
-            except Exception:  # traced values cannot be checked here
+            except jax.errors.ConcretizationTypeError:  # traced values cannot be checked here
                 return False
 
         r = params.randomization
@@ -389,7 +397,7 @@ class RaceEnv:
         a = self.num_agents
         ts = params.tracks
         cmd, n_bad = self.map_action(actions, params)
-        step_fn = lambda c, u, p: dynamics.multi_step(  # noqa: E731
+        step_fn = lambda c, u, p: dynamics.multi_step(
             c, u, p, params.dt, cfg.substeps, cfg.integrator, cfg.model)
         cars = jax.vmap(step_fn)(state.cars, cmd, state.vehicle)
         pose = cars.pose

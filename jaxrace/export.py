@@ -22,8 +22,8 @@ File format ``jaxrace-policy`` version 1, an ``.npz`` archive (`numpy.savez`, no
 
 Why npz rather than safetensors: the car then needs nothing but numpy (already a dependency of
 any ROS Python node) -- safetensors would add a compiled package to the car's environment for no
-gain at this size (~300 kB); npz holds arrays of any dtype and a JSON string with no pickle
-(``np.load(allow_pickle=False)``), so loading an untrusted file cannot run code, like
+gain at this size (~0.5 MB for 256-256); npz holds arrays of any dtype and a JSON string with no
+pickle (``np.load(allow_pickle=False)``), so loading an untrusted file cannot run code, as with
 safetensors; and it is a zip of ``.npy`` files, readable from C++ (cnpy) or by hand.
 
 Bump FORMAT_VERSION (in `jaxrace.inference`) whenever an entry's meaning changes; the loader

@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace.track import TrackSet, cell_index
+from jaxrace.track import TrackSet
 
-__all__ = ["LidarSpec", "beam_angles", "march", "box_ranges", "scan", "scan_poses"]
+__all__ = ["LidarSpec", "beam_angles", "box_ranges", "march", "scan", "scan_poses"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MapError", "OccupancyMap", "load_map", "distance_field"]
+__all__ = ["MapError", "OccupancyMap", "distance_field", "load_map"]
 
 
 class MapError(ValueError):

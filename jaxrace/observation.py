@@ -13,7 +13,7 @@ import math
 
 from jaxrace import obs_layout as L
 
-__all__ = ["project", "line_points_at", "line_heading_at", "clean_scan", "build_observation"]
+__all__ = ["build_observation", "clean_scan", "line_heading_at", "line_points_at", "project"]
 
 
 def _wrap(a):

@@ -19,8 +19,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -28,20 +28,25 @@ import numpy as np
 from flax import struct
 
 from jaxrace.maps import MapError, OccupancyMap, distance_field, load_map
-from jaxrace.trackio import read_centerline_csv, read_raceline_csv, write_centerline_csv, write_raceline_csv
+from jaxrace.trackio import (
+    read_centerline_csv,
+    read_raceline_csv,
+    write_centerline_csv,
+    write_raceline_csv,
+)
 
 __all__ = [
+    "DEFAULT_TRACK",
+    "TRACKS_DIR",
     "TrackData",
     "TrackSet",
-    "TRACKS_DIR",
-    "DEFAULT_TRACK",
     "available_tracks",
-    "resolve_track",
-    "load_track",
-    "stack_tracks",
-    "load_trackset",
     "distance_at",
+    "load_track",
+    "load_trackset",
     "resample_closed",
+    "resolve_track",
+    "stack_tracks",
 ]
 
 TRACKS_DIR = Path(__file__).resolve().parents[1] / "tracks"

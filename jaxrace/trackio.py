@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
+    "RACELINE_COLUMNS",
     "CsvError",
     "read_centerline_csv",
-    "write_centerline_csv",
     "read_raceline_csv",
+    "write_centerline_csv",
     "write_raceline_csv",
-    "RACELINE_COLUMNS",
 ]
 
 RACELINE_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps", "ax_mps2")

@@ -15,7 +15,6 @@ import json
 import time
 
 import jax
-import jax.numpy as jnp
 
 from jaxrace.env import EnvConfig, RaceEnv
 from jaxrace.track import load_trackset
@@ -28,13 +27,13 @@ def bench(mode: str, n: int, ts, min_time: float, iterations: int | None):
     venv = VecEnv(env, n)
     params = env.default_params(ts)
     repeats = max(4, min(200, 8192 // n))
-    obs, state = jax.jit(venv.reset)(jax.random.PRNGKey(0), params)
+    _obs, state = jax.jit(venv.reset)(jax.random.PRNGKey(0), params)
 
     def body(carry, key):
         state, acc = carry
         k1, k2 = jax.random.split(key)
         act = jax.random.uniform(k1, (n, env.num_agents, 2), minval=-1.0, maxval=1.0)
-        obs, state, rew, done, info = venv.step(k2, state, act, params)
+        obs, state, rew, _done, _info = venv.step(k2, state, act, params)
         return (state, acc + rew.sum() + obs.sum() * 1e-9), None
 
     @jax.jit
@@ -47,7 +46,7 @@ def bench(mode: str, n: int, ts, min_time: float, iterations: int | None):
     compile_s = time.perf_counter() - t0
     calls, t0 = 0, time.perf_counter()
     while True:
-        state, acc = jax.block_until_ready(run(state, jax.random.PRNGKey(calls + 2)))
+        state, _acc = jax.block_until_ready(run(state, jax.random.PRNGKey(calls + 2)))
         calls += 1
         el = time.perf_counter() - t0
         if el >= min_time:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -165,8 +166,19 @@ def _episodes(ap, a) -> int:
                "rmse_raw": {k: [round(v, 6) for v in x] for k, x in summ["rmse_raw"].items()},
                "max_loss_s": summ["max_loss_s"], "crashed": summ["crashed"], "n": n,
                "seed": seed, "seconds": round(dt, 1)}
-        print(json.dumps(out))
+        print(json.dumps(_finite(out)))
     return 0
+
+
+def _finite(o):
+    """NaN/inf -> None so the JSON line is strict JSON."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
 
 
 def _close(a, b) -> bool:

@@ -37,7 +37,7 @@ def make_ring_track(folder: Path, radius: float = 6.0, width: float = 2.2, res: 
 
     folder.mkdir(parents=True, exist_ok=True)
     half = radius + width / 2 + 1.0
-    n = int(round(2 * half / res))
+    n = round(2 * half / res)
     c = (np.arange(n) + 0.5) * res - half
     xx, yy = np.meshgrid(c, c[::-1])  # image row 0 = top = highest y
     rr = np.hypot(xx, yy)

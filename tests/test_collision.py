@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxrace.collision import boxes_overlap, footprint_points, pairwise_collisions, wall_collision
 from jaxrace.maps import OccupancyMap, distance_field
@@ -13,7 +12,7 @@ from jaxrace.track import TrackData, stack_tracks
 
 
 def _room(size=10.0, res=0.05):
-    n = int(round(size / res))
+    n = round(size / res)
     free = np.ones((n, n), bool)
     free[0, :] = free[-1, :] = free[:, 0] = free[:, -1] = False
     free[100:102, 100:102] = False  # a 10 cm post at (5.0..5.1, 5.0..5.1)
@@ -25,7 +24,7 @@ def _room(size=10.0, res=0.05):
 def test_wall_collision_geometry():
     ts = _room()
     pts = jnp.asarray(footprint_points(0.58, 0.31, 0.05))
-    hit = lambda x, y, yaw: bool(wall_collision(ts, jnp.int32(0), jnp.array([x, y, yaw]), pts))  # noqa
+    hit = lambda x, y, yaw: bool(wall_collision(ts, jnp.int32(0), jnp.array([x, y, yaw]), pts))
     assert not hit(2.0, 2.0, 0.0)
     # the wall's inner face is at x = 0.05: the car's rear at x - 0.29
     assert not hit(0.05 + 0.29 + 0.06, 2.0, 0.0)

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-
 import jax
 import jax.numpy as jnp
-
+import numpy as np
+import pytest
 from conftest import make_ring_track
+
 from jaxrace import obs_layout as OL
 from jaxrace.env import REWARD_TERMS, EnvConfig, RaceEnv
 from jaxrace.track import load_trackset
@@ -80,7 +79,7 @@ def test_determinism(env, jitted, ring):
         out = []
         for i in range(5):
             key, k = jax.random.split(key)
-            obs, st, r, d, info = step(k, st, jnp.array([[0.1, 0.5], [-0.1, 0.2]]), params)
+            obs, st, _r, _d, _info = step(k, st, jnp.array([[0.1, 0.5], [-0.1, 0.2]]), params)
             out.append(obs)
         return np.stack(out)
     a, b, c = run(1), run(1), run(2)
@@ -93,7 +92,7 @@ def test_nan_actions_are_safe(env, jitted, ring):
     reset, step = jitted
     obs, st = reset(jax.random.PRNGKey(3), params)
     act = jnp.array([[jnp.nan, jnp.inf], [0.0, 5.0]])
-    obs, st2, r, d, info = step(jax.random.PRNGKey(4), st, act, params)
+    obs, st2, r, _d, info = step(jax.random.PRNGKey(4), st, act, params)
     assert int(info["bad_actions"][0]) == 1
     assert np.all(np.isfinite(st2.cars.x)) and np.all(np.isfinite(obs)) and np.all(np.isfinite(r))
     # NaN -> no steering, stop; 5.0 clipped to full speed
@@ -108,7 +107,7 @@ def test_autoreset_next_step(env, ring):
     act = jnp.array([[0.0, 0.0], [0.0, 0.0]])
     dones, valids = [], []
     for i in range(12):
-        obs, st, r, d, info = step(jax.random.PRNGKey(10 + i), st, act, params)
+        obs, st, _r, d, info = step(jax.random.PRNGKey(10 + i), st, act, params)
         dones.append(bool(d))
         valids.append(bool(info["valid"].all()))
         if d:
@@ -127,7 +126,7 @@ def test_reward_terms(env, ring):
     act = jnp.array([[0.0, 1.0], [0.0, 1.0]])
     # car 0 ahead by 2 m, car 1 behind: overtake term +2/3 and -2/3
     s1 = _place(env, st, params, [12.0, 10.0], speed=2.0)
-    _, _, r, _, info = step(jax.random.PRNGKey(1), s1, act, params)
+    _, _, _r, _, info = step(jax.random.PRNGKey(1), s1, act, params)
     o = np.asarray(info["reward_terms"]["overtake"])
     assert o[0] > 0.5 and o[1] < -0.5 and o[0] == pytest.approx(-o[1], abs=0.05)
     assert np.all(np.asarray(info["reward_terms"]["progress"]) > 0)
@@ -147,7 +146,7 @@ def test_reward_terms(env, ring):
     assert sm[0] > 0.4 and sm[1] == 0.0
     # collision: car 0 placed into the outer wall -> terminated, collision term 1
     s4 = _place(env, st, params, [20.0, 10.0], lat=[-1.0, 0.0], speed=2.0)
-    _, st4, r4, d4, info = step(jax.random.PRNGKey(1), s4, act, params)
+    _, _st4, r4, d4, info = step(jax.random.PRNGKey(1), s4, act, params)
     assert bool(d4) and bool(info["terminated"][0]) and not bool(info["terminated"][1])
     assert bool(info["truncated"][1])
     assert float(info["reward_terms"]["collision"][0]) == 1.0
@@ -177,7 +176,7 @@ def test_car_car_collision_and_overtake_count(env, ring):
 
 
 def test_laps_counted_backwards_safe(env, ring):
-    ts, data = ring
+    ts, _data = ring
     params = env.default_params(ts, max_time=60.0)
     _, st = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     step = jax.jit(env.step)
@@ -190,7 +189,7 @@ def test_laps_counted_backwards_safe(env, ring):
         key, k = jax.random.split(key)
         steer = (np.arctan(0.3302 / 6.0) - 0.3 * float(s.lat[0]) - 0.6 * head) / 0.34
         act = jnp.array([[steer, 1.0], [0.0, -1.0]])  # car 1 stands aside
-        obs, s, _, d, info = step(k, s, act, params)
+        obs, s, _, d, _info = step(k, s, act, params)
         head = float(obs[0, OL.EGO_ERR[0] + 1]) * np.pi
         assert not bool(d), i
     assert int(s.laps[0]) == 1 and int(s.laps[1]) == 0
@@ -200,7 +199,7 @@ def test_laps_counted_backwards_safe(env, ring):
 def test_batch_two_tracks_and_vmap_params(tmp_path):
     y1 = make_ring_track(tmp_path / "a", radius=5.0, name="a")
     y2 = make_ring_track(tmp_path / "b", radius=8.0, width=1.5, name="b")
-    ts, data = load_trackset([y1, y2], num_points=256)
+    ts, _data = load_trackset([y1, y2], num_points=256)
     assert ts.num_tracks == 2
     env = RaceEnv(EnvConfig(lidar_iterations=16))
     venv = VecEnv(env, 16)
@@ -222,7 +221,7 @@ def test_batch_two_tracks_and_vmap_params(tmp_path):
     pb = params.replace(speed_max=jnp.array([1.0, 3.0]))
     obs, st = jax.jit(v2.reset)(jax.random.PRNGKey(0), pb)
     for i in range(10):
-        obs, st, r, d, info = jax.jit(v2.step)(jax.random.PRNGKey(i), st, jnp.ones((2, 2, 2)), pb)
+        obs, st, _r, d, info = jax.jit(v2.step)(jax.random.PRNGKey(i), st, jnp.ones((2, 2, 2)), pb)
     v = np.asarray(st.cars.x[:, 0, 3])
     assert v[0] < 1.2 and v[1] > 2.0
 
@@ -237,7 +236,7 @@ def test_randomization_and_full_scan(ring):
     obs, st = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     assert np.all((st.vehicle.mu > 0.5 * 1.0489 - 1e-4) & (st.vehicle.mu < 0.6 * 1.0489 + 1e-4))
     assert np.all(st.cars.delay_steps >= 2) and np.all(st.cars.delay_steps <= 5)
-    obs, st, r, d, info = jax.jit(env.step)(jax.random.PRNGKey(1), st, jnp.zeros((2, 2)), params)
+    obs, st, _r, _d, info = jax.jit(env.step)(jax.random.PRNGKey(1), st, jnp.zeros((2, 2)), params)
     assert info["scan"].shape == (2, 1080)
     dropped = ~np.isfinite(np.asarray(info["scan"]))
     assert 0.4 < dropped.mean() < 0.6

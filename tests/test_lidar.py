@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
-
-import jax
-import jax.numpy as jnp
-
 from conftest import shared_path
+
 from jaxrace import lidar
 from jaxrace.maps import OccupancyMap, distance_field
 from jaxrace.track import TrackData, stack_tracks
@@ -32,7 +31,7 @@ def test_scan_parity_with_f1tenth_gym(name):
 
 def _room(size=10.0, res=0.05):
     """A square room of free space with 1-cell walls, origin at (0, 0)."""
-    n = int(round(size / res))
+    n = round(size / res)
     free = np.ones((n, n), bool)
     free[0, :] = free[-1, :] = free[:, 0] = free[:, -1] = False
     m = OccupancyMap(free, res, (0.0, 0.0, 0.0))

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import shared_path
 from PIL import Image
 
-import jax.numpy as jnp
-
-from conftest import shared_path
 from jaxrace.maps import MapError, distance_field, load_map
 from jaxrace.track import TrackData, distance_at, resample_closed, stack_tracks
 from jaxrace.trackio import CsvError, read_centerline_csv, read_raceline_csv, write_raceline_csv

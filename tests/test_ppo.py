@@ -1,8 +1,9 @@
 """PPO trainer: GAE, config validation, distributions, learning, checkpoint/resume, sharding, CLI.
 
-CI-sized: one small 2-car config (scripted + pool + self-play envs, 64-64 network) is compiled
-once per module and shared by the learning and checkpoint tests; the sharded run and the CLI run
-in subprocesses.
+CI-sized: the "test" preset (2 cars; scripted + pool + self-play envs; 64-64 network) is compiled
+once per module and shared by the learning and checkpoint tests. The sharded run and the CLI run
+in subprocesses; the persistent compilation cache (jaxrace.config.enable_compilation_cache, also
+used by scripts/train.py) lets the CLI reuse the fixture's compiled rollout / learning programs.
 """
 
 from __future__ import annotations
@@ -22,15 +23,13 @@ import pytest
 
 from jaxrace import checkpoint as ckpt
 from jaxrace import obs_layout as OL
-from jaxrace.config import Config, ConfigError, HyperParams, parse_overrides
+from jaxrace.config import Config, ConfigError, HyperParams, enable_compilation_cache, \
+    parse_overrides
 from jaxrace.networks import ActorCritic, make_dist
 from jaxrace.ppo import PPO, compute_gae
 
 REPO = Path(__file__).resolve().parents[1]
 
-SMALL = dict(track=("default",), num_envs=16, num_steps=16, num_updates=60, num_minibatches=2,
-             update_epochs=4, hidden=(64, 64), max_time=4.0, lr=1e-3, chunk_updates=2,
-             pursuit_frac=0.25, pool_frac=0.25, pool_size=2, pool_every=2, anneal_lr=False)
 
 
 # ------------------------------------------------------------------------------ GAE
@@ -174,7 +173,8 @@ def test_distributions(kind):
 @pytest.fixture(scope="module")
 def small():
     """The small config's PPO with its rollout and learning phases jitted (as train.py runs)."""
-    cfg = Config(**SMALL)
+    enable_compilation_cache()
+    cfg = Config.preset("test")
     ppo = PPO(cfg)
     ro, le = ppo.timing_fns()
     ro, le = jax.jit(ro), jax.jit(le)
@@ -251,8 +251,9 @@ def test_hyperparams_are_traced(small):
 
 _SHARDED = r"""
 import json, jax, numpy as np
-from jaxrace.config import Config
+from jaxrace.config import Config, enable_compilation_cache
 from jaxrace.ppo import PPO
+enable_compilation_cache()
 cfg = Config(track=("default",), num_envs=8, num_steps=8, num_updates=2, num_minibatches=2,
              update_epochs=1, hidden=(32, 32), max_time=4.0, chunk_updates=1,
              pursuit_frac=0.25, pool_frac=0.25, pool_size=2, pool_every=1, num_devices=2)

@@ -7,8 +7,12 @@ the ego (car 0) are produced at the rates and noise levels of the paper's car, i
 
 * **LiDAR** at ``lidar_rate`` (1.5 Hz): the env's full scan (Gaussian range noise
   ``lidar_noise`` = 0.01 m, LiDAR ``lidar_offset`` forward of the base) through the real
-  detector (:func:`~jaxrace.perception.lidar_detect.detect_cars`: adaptive-breakpoint clustering,
-  L-shape fit, car-size gate). Walls give candidate clusters too; the tracker gates them.
+  detector (:func:`~jaxrace.perception.lidar_detect.detect_cars`: adaptive-breakpoint clustering
+  with breaks across > 2 no-return beams, L-shape fit, car-size gate). Walls give candidate
+  clusters too; the tracker gates them. Each detection then gets an extra Gaussian error
+  ``lidar_centre_sigma`` = 0.04 m per axis: the ray-cast scan alone gives ~0.01 m centres,
+  while the real car's detector is off by ~0.05 m (REAL_CAR.lidar_sigma; motion during the
+  scan, latency, real returns); set it to 0 for the ideal detector.
 * **Camera** at ``camera_rate`` (2.5 Hz): :func:`~jaxrace.perception.camera.simulate_detection`
   (misses, false positives, depth dropout; camera ``SIM_CAMERA.mount`` 0.15 m forward) with the
   paper-like range model ``r = a / (h + b) + c`` fitted on simulated samples
@@ -19,8 +23,21 @@ the ego (car 0) are produced at the rates and noise levels of the paper's car, i
 The opponent follows the raceline by pure pursuit at a speed drawn per episode from
 ``opp_speed``; the ego follows it on the same line with a gap controller whose target gap
 oscillates within ``gap_band``, so the range changes and the opponent moves across the field of
-view. The filter (:mod:`jaxrace.perception.ukf`, numpy) is fed the events causally and predicted
-to a 10 Hz output grid, which is scored against the truth.
+view. Episodes that end in a crash are cut before it. The filter
+(:mod:`jaxrace.perception.ukf`, numpy, :data:`SIM_SETTINGS`) is fed the events causally and
+predicted to a 10 Hz output grid, which is scored against the truth.
+
+Filter additions in :class:`OpponentEstimator` (on top of ``ukf.tracker_step``):
+
+* ego motion (``SimConfig.ego_motion``): ``"corotating"`` (default) moves the track into the
+  current ego frame with the odometry increment but keeps the velocity's ego-frame components,
+  i.e. assumes the opponent turns with the ego (a car ahead on the same line); ``"world"`` is
+  ``ukf.ego_motion_compensate`` (velocity = the opponent's world velocity); ``"none"`` leaves
+  ego motion to the process noise (the paper's). A new track starts at the ego's velocity.
+* wall-lock guards: LiDAR never starts a track; a scan with two or more candidates inside the
+  gate is not used; a gated-out detection widens the kinematic covariance (``reject_inflation``)
+  so the camera / LiDAR can pull a manoeuvring track back instead of the track being lost.
+* the chosen box's yaw updates the direction of the velocity (``heading_sigma``).
 
 Study (``python scripts/estimate_pose.py --episodes 100 --json``), see :func:`run_study`.
 
@@ -151,12 +168,17 @@ class SimConfig:
         return int(round(self.duration / self.control_dt))
 
 
-# Simulation estimator settings (NOT the real car's calibration). Sensor models fitted by
-# logs.sensor_fit on simulated calibration episodes (calibrate_sim_settings(seed=1000),
-# 30 episodes on Spielberg, disjoint from the study's seeds); process noise chosen by hand on
-# those episodes (see the module notes in calibrate_sim_settings).
+# Simulation estimator settings (NOT the real car's calibration). Sensor models (lidar_*,
+# camera_mount, bearing_sigma, depth_*, yolo_*) fitted by logs.sensor_fit on simulated
+# calibration episodes: calibrate_sim_settings(20, seed=1000) on the shared Spielberg map
+# (seeds disjoint from the study's; `scripts/estimate_pose.py --calibrate --episodes 20`).
+# Hand-chosen on the same episodes: q_acc (grid 0.01-1: lower tracks steady driving better,
+# higher follows turns; 0.1 with the rejection inflation of OpponentEstimator balances them),
+# bias_states off (no drifting biases in the simulation), v0_sigma (the opponent's speed
+# differs from the ego's by up to ~1 m/s), lidar_can_init off (only the camera, which
+# identifies the car, may start a track: a LiDAR cluster may be a wall).
 SIM_SETTINGS = REAL_CAR.replace(
-    q_acc=0.2, q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
+    q_acc=0.1, q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
     lost_timeout=4.0,
     lidar_mount=(0.071444, 0.0042220, -0.0013569), lidar_sigma=0.040547,
     camera_mount=(0.15, 0.0, 0.0), bearing_sigma=0.012835, depth_offset=0.29066,
@@ -235,9 +257,9 @@ def sensor_ticks(t, rate: float, phase: float = 0.0):
     [Hz] with first reading at ``phase`` [s] produces one (the first step at or after each
     tick ``phase + k / rate``)."""
     t = np.asarray(t, float)
-    k = np.floor((t - phase) * rate + 1e-9)
+    k = np.floor((t - phase) * rate + 1e-6)
     prev = np.concatenate([[-1.0], k[:-1]]) if len(t) else k
-    return (k > prev) & (t >= phase - 1e-9)
+    return (k > prev) & (t >= phase - 1e-6)
 
 
 # --------------------------------------------------------------------------- camera model fit
@@ -293,7 +315,9 @@ def _rollout_fn(cfg: SimConfig):
     from jaxrace.dynamics import ISLIP, IV, IYAW_RATE
     from jaxrace.env import EnvConfig, RaceEnv
 
-    env = RaceEnv(EnvConfig(scan_mode="full"))
+    fields = {f.name for f in dataclasses.fields(EnvConfig)}
+    extra = {"sensor_noise": True} if "sensor_noise" in fields else {}  # the scan range noise
+    env = RaceEnv(EnvConfig(scan_mode="full", **extra))
     lo, hi = cfg.gap_band
 
     def episode(k, params):
@@ -348,12 +372,13 @@ def simulate_episodes(n: int, track: str | None = None, cfg: SimConfig = SimConf
         lidar_offset=cfg.lidar_offset, speed_max=max(3.0, cfg.ego_speed[1], cfg.opp_speed[1]))
     base = jax.random.PRNGKey(seed)
     keys = jax.numpy.stack([jax.random.fold_in(base, first + i) for i in range(n)])
-    tt, pose, vel, scan, done = (np.asarray(a) for a in fn(keys, params))
+    _, pose, vel, scan, done = (np.asarray(a) for a in fn(keys, params))
     out = []
     for i in range(n):
         d = np.flatnonzero(done[i])
         m = int(d[0]) if len(d) else cfg.steps  # drop the crash step and everything after
-        out.append(Episode(t=tt[i, :m].astype(float), ego=pose[i, :m, 0].astype(float),
+        # float64 step times (the env's float32 clock drifts by ~1e-5 s over an episode)
+        out.append(Episode(t=cfg.control_dt * np.arange(1, m + 1), ego=pose[i, :m, 0].astype(float),
                            opp=pose[i, :m, 1].astype(float), ego_vel=vel[i, :m, 0].astype(float),
                            opp_vel=vel[i, :m, 1].astype(float), scan=scan[i, :m],
                            crashed=bool(len(d))))
@@ -681,8 +706,8 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
         ovel[0] = ovel[1]
     lt = sensor_ticks(ep.t, cfg.lidar_rate, rng.uniform(0, 1 / cfg.lidar_rate))
     ct = sensor_ticks(ep.t, cfg.camera_rate, rng.uniform(0, 1 / cfg.camera_rate))
-    ot = sensor_ticks(ep.t, cfg.output_rate, 0.0)
-    lm = (cfg.lidar_offset, 0.0, 0.0)
+    ot = sensor_ticks(ep.t, cfg.output_rate, 1.0 / cfg.output_rate)  # t = 0.1, 0.2, ... s
+    lm_true = (cfg.lidar_offset, 0.0, 0.0)
     cm = settings.camera_mount
     rec = {k: [] for k in ("ot", "ox", "og", "lt", "lp", "lg", "lr", "yt", "yp", "yr", "yg",
                            "dt", "dp", "dr", "dg")}
@@ -694,15 +719,15 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
             cen, yaws = est.sense_lidar(ep.scan[k])
             info = est.lidar_step(t, cen, odom[k], ovel[k], yaws)
             cnt["lidar_events"] += 1
-            base = U.from_sensor_frame(cen, lm) if len(cen) else cen
+            base = U.from_sensor_frame(cen, lm_true) if len(cen) else cen
             if _nearest(base, gt[k])[1] <= 0.5:
                 cnt["lidar_with_opponent"] += 1
             if bool(info.accepted) or bool(info.reinit):
-                p = base[int(info.index)]
+                j = int(info.index)
                 cnt["lidar_used"] += 1
-                cnt["lidar_wrong"] += int(np.hypot(*(p - gt[k, :2])) > 0.5)
+                cnt["lidar_wrong"] += int(np.hypot(*(base[j] - gt[k, :2])) > 0.5)
                 rec["lt"].append(t)
-                rec["lp"].append(p)
+                rec["lp"].append(U.from_sensor_frame(cen[j], settings.lidar_mount))
                 rec["lr"].append(cen[int(info.index)])
                 rec["lg"].append(gt[k, :2])
         if ct[k]:
@@ -771,7 +796,7 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
     ox, og = cat2("out_x"), cat2("out_gt")
     have = np.all(np.isfinite(ox), axis=1)
     err = np.hypot(*(ox[have] - og[have]).T)
-    lost_run, best = 0, 0
+    best = 0
     for r in results:
         h = np.all(np.isfinite(r.out_x), axis=1)
         e = np.hypot(*(r.out_x[h] - r.out_gt[h]).T) > loss_threshold
@@ -779,7 +804,6 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
         for v in e:
             run = run + 1 if v else 0
             best = max(best, run)
-    del lost_run
     counts = {}
     for r in results:
         for k, v in r.counts.items():
