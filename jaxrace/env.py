@@ -253,6 +253,8 @@ class RaceEnv:
         n = ts.num_points
         idx = jnp.round(s / (length / n)).astype(jnp.int32) % n
         s_p, lat_p, idx = project(jnp, line, length, xy, idx, 2)
+        # race positions from the projected (jittered) poses, as the car would measure them
+        race0 = race0 + wrap_angle((s_p - s) / length * 2 * jnp.pi) / (2 * jnp.pi) * length
         f = jnp.float32
         return EnvState(
             cars=cars, vehicle=vehicle, track_id=track_id, s=s_p, idx=idx, lat=lat_p,

@@ -76,9 +76,13 @@ def line_points_at(xp, line_xy, length, s):
 
 
 def line_heading_at(xp, line_xy, length, s):
-    """Heading (rad) of the line's segment at arc length s."""
-    a, b, _ = _interp(xp, line_xy, length, s)
-    d = b - a
+    """Heading (rad) of the line at arc length s: the chord from s - ds to s + ds.
+
+    Continuous in s (a per-segment heading would jump at the vertices, where float rounding
+    can pick either neighbour).
+    """
+    ds = length / line_xy.shape[0]
+    d = line_points_at(xp, line_xy, length, s + ds) - line_points_at(xp, line_xy, length, s - ds)
     return xp.arctan2(d[..., 1], d[..., 0])
 
 
