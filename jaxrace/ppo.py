@@ -75,7 +75,8 @@ __all__ = ["PPO", "TrainState", "RunningStats", "OpponentState", "Transition", "
            "compute_gae", "make_evaluate", "AXIS"]
 
 AXIS = "data"
-_NORM_EPS = 1e-4
+NORM_EPS = 1e-4  # added to the running variance before the square root
+_NORM_EPS = NORM_EPS
 
 
 # ------------------------------------------------------------------------------------- state
@@ -619,8 +620,10 @@ def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: fl
 
     Returns `evaluate(params, obs_norm, key) -> dict` of per-episode arrays (num_envs,), one
     episode per env: crashed (car 0), collision (any car), car_collision, ahead (car 0 leads at
-    the end and did not crash), overtakes, laps, lap_time (s, first full lap, 0 if none),
-    distance (m), time (s). `summarize_eval` turns it into rates.
+    the end and did not crash), overtakes, laps, lap_time (s, first full lap from the standing
+    start, overtake included; 0 if none), best_lap_time (s, fastest completed lap; laps after
+    the first are flying laps), distance (m), time (s). `summarize_eval` turns it into rates.
+    Both cars start at rest; the episode ends at a crash of either car or after max_time s.
     """
     if config.num_agents != 2:
         raise ValueError("make_evaluate needs num_agents == 2")
@@ -643,7 +646,7 @@ def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: fl
         f = jnp.float32
         z = jnp.zeros((), f)
         rec0 = dict(done=jnp.zeros((), bool), crashed=z, collision=z, car_collision=z, ahead=z,
-                    overtakes=z, laps=z, lap_time=z, distance=z, time=z)
+                    overtakes=z, laps=z, lap_time=z, best_lap_time=z, distance=z, time=z)
 
         def body(c, k):
             st, rec = c
@@ -652,6 +655,10 @@ def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: fl
             _, st2, _, done, info = env.step(k, st, jnp.stack([a0, a1]), envp)
             live = ~rec["done"]
             first_lap = (rec["lap_time"] == 0) & (info["lap_time"][0] > 0)
+            lap_done = info["new_lap"][0] & (info["lap_time"][0] > 0)
+            best = jnp.where(rec["best_lap_time"] > 0,
+                             jnp.minimum(rec["best_lap_time"], info["lap_time"][0]),
+                             info["lap_time"][0])
             upd = lambda old, new: jnp.where(live & done, new, old)  # noqa: E731
             rec = dict(
                 done=rec["done"] | done,
@@ -662,6 +669,7 @@ def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: fl
                 overtakes=upd(rec["overtakes"], info["overtakes"][0].astype(f)),
                 laps=upd(rec["laps"], info["laps"][0].astype(f)),
                 lap_time=jnp.where(live & first_lap, info["lap_time"][0], rec["lap_time"]),
+                best_lap_time=jnp.where(live & lap_done, best, rec["best_lap_time"]),
                 distance=upd(rec["distance"], st2.race_pos[0] - st2.start_pos[0]),
                 time=upd(rec["time"], info["time"]),
             )
@@ -692,7 +700,11 @@ def summarize_eval(rec: dict, ref_lap_time: float | None = None) -> dict:
         "lap_time": float(np.mean(r["lap_time"][laps])) if laps.any() else None,
         "mean_speed": float(np.mean(r["distance"] / np.maximum(r["time"], 1e-6))),
     }
-    if ref_lap_time and out["lap_time"]:
+    best = r["best_lap_time"] > 0
+    out["best_lap_time"] = float(np.mean(r["best_lap_time"][best])) if best.any() else None
+    if ref_lap_time:
         out["lap_time_ref"] = float(ref_lap_time)
-        out["lap_time_ratio"] = out["lap_time"] / float(ref_lap_time)
+        for k in ("lap_time", "best_lap_time"):
+            if out[k]:
+                out[f"{k}_ratio"] = out[k] / float(ref_lap_time)
     return out
