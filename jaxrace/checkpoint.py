@@ -30,8 +30,16 @@ from flax import serialization
 from jaxrace import obs_layout as OL
 from jaxrace.config import Config
 
-__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_raw", "load_meta",
-           "restore", "check_config", "RESUME_MUTABLE"]
+__all__ = [
+    "FORMAT_VERSION",
+    "RESUME_MUTABLE",
+    "CheckpointError",
+    "check_config",
+    "load_meta",
+    "load_raw",
+    "restore",
+    "save_checkpoint",
+]
 
 FORMAT_VERSION = 1
 STATE_FILE = "state.msgpack"
@@ -114,7 +122,7 @@ def load_raw(directory) -> tuple[dict, dict]:
         raise CheckpointError(f"checkpoint {directory} lacks {STATE_FILE}")
     try:
         sd = serialization.msgpack_restore(f.read_bytes())
-    except Exception as e:  # msgpack raises several types
+    except Exception as e:  # noqa: BLE001  (msgpack raises many types)
         raise CheckpointError(f"corrupt {f}: {e}") from None
     return sd, meta
 
@@ -137,7 +145,7 @@ def restore(directory, ppo, check: bool = True):
     sd, meta = load_raw(directory)
     try:
         saved_cfg = Config.from_dict(meta["config"])
-    except Exception as e:
+    except (ValueError, TypeError, KeyError) as e:
         raise CheckpointError(f"checkpoint {directory} has an unreadable config: {e}") from None
     if check:
         check_config(saved_cfg, ppo.cfg)

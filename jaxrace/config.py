@@ -22,8 +22,15 @@ from flax import struct
 
 from jaxrace.env import REWARD_TERMS, RewardWeights
 
-__all__ = ["Config", "HyperParams", "PRESETS", "parse_overrides", "SWEEP_KEYS", "ConfigError",
-           "enable_compilation_cache"]
+__all__ = [
+    "PRESETS",
+    "SWEEP_KEYS",
+    "Config",
+    "ConfigError",
+    "HyperParams",
+    "enable_compilation_cache",
+    "parse_overrides",
+]
 
 _ACTIVATIONS = ("relu", "tanh", "elu", "silu")
 _ACTION_DISTS = ("gaussian", "tanh")
@@ -213,8 +220,8 @@ class Config:
     def env_split(self) -> tuple[int, int, int]:
         """(scripted, pool, self-play) env counts per device."""
         n = self.envs_per_device
-        n_pp = int(round(self.pursuit_frac * n))
-        n_pool = min(int(round(self.pool_frac * n)), n - n_pp)
+        n_pp = round(self.pursuit_frac * n)
+        n_pool = min(round(self.pool_frac * n), n - n_pp)
         return n_pp, n_pool, n - n_pp - n_pool
 
     @property
@@ -231,21 +238,27 @@ class Config:
 
 # Presets: "quick" shows learning within minutes on a 2-core laptop; "cpu" targets overtaking a
 # 1.5 m/s pure-pursuit car on a 2-core CPU in ~20 min; "gpu" uses thousands of envs.
+# rew_collision = -100: stuck behind a slower car the learner loses ~1 reward per step, so with
+# the env's -5 (crash cost ~ -5 - the lost future ~100) passing 2 s sooner pays for a ~20%
+# collision risk and the policy learns risky passes (30% collisions); at -100 it waits for a
+# clear pass (1% collisions, same lap time, in a 64-env x 300-update experiment).
 PRESETS: dict[str, dict[str, Any]] = {
     # CI-sized: the unit tests' config (scripted + pool + self-play envs, small network)
-    "test": dict(num_envs=16, num_steps=16, num_updates=60, num_minibatches=2, update_epochs=4,
-                 hidden=(64, 64), max_time=4.0, lr=1e-3, chunk_updates=2, pursuit_frac=0.25,
-                 pool_frac=0.25, pool_size=2, pool_every=2, anneal_lr=False),
-    "quick": dict(num_envs=64, num_steps=32, num_updates=60, num_minibatches=4, update_epochs=4,
-                  max_time=15.0, lr=5e-4, chunk_updates=5, pursuit_frac=0.5,
-                  opp_speed=(1.0, 2.0)),
-    "cpu": dict(num_envs=256, num_steps=32, num_updates=1500, num_minibatches=4,
-                update_epochs=4, max_time=40.0, lr=3e-4, ent_coef=0.0, chunk_updates=10,
-                pursuit_frac=0.75, opp_speed=(1.0, 2.0), start_gap=(1.0, 10.0),
-                max_minutes=19.0),
-    "gpu": dict(num_envs=4096, num_steps=32, num_updates=2000, num_minibatches=8,
-                update_epochs=4, max_time=30.0, lr=3e-4, chunk_updates=20, pursuit_frac=0.5,
-                pool_frac=0.25, opp_speed=(1.0, 2.5)),
+    "test": {"num_envs": 16, "num_steps": 16, "num_updates": 60, "num_minibatches": 2,
+             "update_epochs": 4, "hidden": (64, 64), "max_time": 4.0, "lr": 1e-3,
+             "chunk_updates": 2, "pursuit_frac": 0.25, "pool_frac": 0.25, "pool_size": 2,
+             "pool_every": 2, "anneal_lr": False},
+    "quick": {"num_envs": 64, "num_steps": 32, "num_updates": 150, "num_minibatches": 4,
+              "update_epochs": 4, "max_time": 15.0, "lr": 5e-4, "chunk_updates": 5,
+              "pursuit_frac": 0.5, "opp_speed": (1.0, 2.0), "rew_collision": -100.0},
+    "cpu": {"num_envs": 256, "num_steps": 32, "num_updates": 1500, "num_minibatches": 4,
+            "update_epochs": 4, "max_time": 40.0, "lr": 3e-4, "ent_coef": 0.0,
+            "chunk_updates": 10, "pursuit_frac": 0.75, "opp_speed": (1.0, 2.0),
+            "start_gap": (1.0, 10.0), "rew_collision": -100.0, "max_minutes": 19.0},
+    "gpu": {"num_envs": 4096, "num_steps": 32, "num_updates": 2000, "num_minibatches": 8,
+            "update_epochs": 4, "max_time": 30.0, "lr": 3e-4, "chunk_updates": 20,
+            "pursuit_frac": 0.5, "pool_frac": 0.25, "opp_speed": (1.0, 2.5),
+            "rew_collision": -100.0},
 }
 
 
@@ -269,7 +282,7 @@ class HyperParams:
     def from_config(cls, cfg: Config) -> HyperParams:
         import jax.numpy as jnp
 
-        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        f = lambda x: jnp.asarray(x, jnp.float32)
         return cls(lr=f(cfg.lr), ent_coef=f(cfg.ent_coef), clip_eps=f(cfg.clip_eps),
                    vf_coef=f(cfg.vf_coef), gae_lambda=f(cfg.gae_lambda), gamma=f(cfg.gamma),
                    anneal_updates=f(cfg.num_updates),

@@ -16,7 +16,7 @@ from jaxrace import obs_layout as OL
 from jaxrace.env import EnvParams, EnvState
 from jaxrace.observation import line_points_at
 
-__all__ = ["pure_pursuit", "pure_pursuit_steer", "follow_the_gap", "speed_to_action"]
+__all__ = ["follow_the_gap", "pure_pursuit", "pure_pursuit_steer", "speed_to_action"]
 
 
 def speed_to_action(speed, params: EnvParams):

@@ -25,15 +25,22 @@ log_std is clipped to [LOG_STD_MIN, LOG_STD_MAX] where used.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["ActorCritic", "DiagGaussian", "TanhGaussian", "make_dist", "layer_names",
-           "LOG_STD_MIN", "LOG_STD_MAX"]
+__all__ = [
+    "LOG_STD_MAX",
+    "LOG_STD_MIN",
+    "ActorCritic",
+    "DiagGaussian",
+    "TanhGaussian",
+    "layer_names",
+    "make_dist",
+]
 
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0

@@ -71,8 +71,17 @@ from jaxrace.env import EnvConfig, EnvParams, RaceEnv
 from jaxrace.networks import ActorCritic, make_dist
 from jaxrace.wrappers import VecEnv
 
-__all__ = ["PPO", "TrainState", "RunningStats", "OpponentState", "Transition", "make_train",
-           "compute_gae", "make_evaluate", "AXIS"]
+__all__ = [
+    "AXIS",
+    "PPO",
+    "OpponentState",
+    "RunningStats",
+    "TrainState",
+    "Transition",
+    "compute_gae",
+    "make_evaluate",
+    "make_train",
+]
 
 AXIS = "data"
 NORM_EPS = 1e-4  # added to the running variance before the square root
@@ -294,10 +303,10 @@ class PPO:
         abstract = jax.eval_shape(self.venv.reset, k_env, self.env_params(hp))[1]
         env_state = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), abstract)
         env_state = env_state.replace(done=jnp.ones_like(env_state.done))
-        k_idx, k_speed = jax.random.split(self._local_key(k_opp))
+        k_speed = self._local_key(k_opp)
         pool_params = pool_norm = None
         if self.n_pool:
-            stack = lambda t: jax.tree.map(  # noqa: E731
+            stack = lambda t: jax.tree.map(
                 lambda x: jnp.broadcast_to(x, (cfg.pool_size,) + x.shape), t)
             pool_params = stack(params)
             pool_norm = stack(RunningStats.create())
@@ -316,8 +325,8 @@ class PPO:
             abstract = jax.eval_shape(lambda k: self._init_local(k), jax.random.PRNGKey(0))
         finally:
             self._collective = self.sharded
-        rep = lambda t: jax.tree.map(lambda _: P(), t)  # noqa: E731
-        shard = lambda t: jax.tree.map(lambda _: P(AXIS), t)  # noqa: E731
+        rep = lambda t: jax.tree.map(lambda _: P(), t)
+        shard = lambda t: jax.tree.map(lambda _: P(AXIS), t)
         o = abstract.opp
         return TrainState(
             params=rep(abstract.params), opt_state=rep(abstract.opt_state),
@@ -417,7 +426,7 @@ class PPO:
             act = self._opponent_actions(ts, env_state, obs, opp, dist.to_env(raw), k_opp)
             _, env_state2, rew, done, info = self.venv.step(k_env, env_state, act, env_params)
             opp = self._resample_opponents(opp, done, k_res)
-            per_car = lambda x: jnp.broadcast_to(x[:, None], (self.n, self.A))  # noqa: E731
+            per_car = lambda x: jnp.broadcast_to(x[:, None], (self.n, self.A))
             tr = Transition(
                 obs=self.rows(nobs), raw_action=self.rows(raw), logp=self.rows(logp),
                 value=self.rows(value), reward=self.rows(rew) * cfg.reward_scale,
@@ -455,7 +464,7 @@ class PPO:
         dist = make_dist(cfg.action_dist, mean_pre, log_std)
         logp = dist.log_prob(raw)
         ent = dist.entropy(raw)
-        msum = lambda x: (x * w).sum() / denom  # noqa: E731  (local part of a global mean)
+        msum = lambda x: (x * w).sum() / denom
         if cfg.norm_adv:
             mu = self._psum((adv * w).sum()) / denom
             var = self._psum((((adv - mu) ** 2) * w).sum()) / denom
@@ -481,7 +490,7 @@ class PPO:
         adv, target = compute_gae(traj.reward, traj.value, last_value, traj.done,
                                   traj.terminated, traj.valid, hp.gamma, hp.gae_lambda)
         w = traj.valid.astype(jnp.float32)
-        flat = lambda x: x.reshape((self.batch_rows,) + x.shape[2:])  # noqa: E731
+        flat = lambda x: x.reshape((self.batch_rows,) + x.shape[2:])
         batch = tuple(flat(x) for x in (traj.obs, traj.raw_action, traj.logp, traj.value, adv,
                                         target, w))
         m, mb = cfg.num_minibatches, self.mb_size
@@ -544,7 +553,7 @@ class PPO:
         if self.n_pool:
             snap = (update % cfg.pool_every) == 0
             slot = opp.pool_count % cfg.pool_size
-            put = lambda buf, x: buf.at[slot].set(jnp.where(snap, x, buf[slot]))  # noqa: E731
+            put = lambda buf, x: buf.at[slot].set(jnp.where(snap, x, buf[slot]))
             opp = opp.replace(pool_params=jax.tree.map(put, opp.pool_params, params),
                               pool_norm=jax.tree.map(put, opp.pool_norm, obs_norm),
                               pool_count=opp.pool_count + snap.astype(jnp.int32))
@@ -556,7 +565,7 @@ class PPO:
         n = jnp.maximum(ep["episodes"], 1.0)
         has = ep["episodes"] > 0
         nan = jnp.float32(jnp.nan)
-        per_ep = lambda x: jnp.where(has, x / n, nan)  # noqa: E731
+        per_ep = lambda x: jnp.where(has, x / n, nan)
         out = {
             "episodes": ep["episodes"], "reward": ep["reward"],
             "return": per_ep(ep["return"]), "length": per_ep(ep["length"]),
@@ -638,15 +647,16 @@ def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: fl
     ppo = PPO(cfg, tracks)
     env = ppo.env
     la = config.opp_lookahead if lookahead is None else lookahead
-    steps = int(math.ceil(cfg.max_time / (0.01 * cfg.substeps))) + 1
+    steps = math.ceil(cfg.max_time / (0.01 * cfg.substeps)) + 1
 
     def one(params, stats, key):
         envp = ppo.base_params.replace(rewards=HyperParams.from_config(cfg).rewards)
         _, st = env.reset(key, envp)
         f = jnp.float32
         z = jnp.zeros((), f)
-        rec0 = dict(done=jnp.zeros((), bool), crashed=z, collision=z, car_collision=z, ahead=z,
-                    overtakes=z, laps=z, lap_time=z, best_lap_time=z, distance=z, time=z)
+        rec0 = {"done": jnp.zeros((), bool), **{k: z for k in (
+            "crashed", "collision", "car_collision", "ahead", "overtakes", "laps", "lap_time",
+            "best_lap_time", "distance", "time")}}
 
         def body(c, k):
             st, rec = c
@@ -659,20 +669,20 @@ def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: fl
             best = jnp.where(rec["best_lap_time"] > 0,
                              jnp.minimum(rec["best_lap_time"], info["lap_time"][0]),
                              info["lap_time"][0])
-            upd = lambda old, new: jnp.where(live & done, new, old)  # noqa: E731
-            rec = dict(
-                done=rec["done"] | done,
-                crashed=upd(rec["crashed"], info["terminated"][0].astype(f)),
-                collision=upd(rec["collision"], info["terminated"].any().astype(f)),
-                car_collision=upd(rec["car_collision"], info["car_collision"].any().astype(f)),
-                ahead=upd(rec["ahead"], (st2.lead[0] & ~info["terminated"][0]).astype(f)),
-                overtakes=upd(rec["overtakes"], info["overtakes"][0].astype(f)),
-                laps=upd(rec["laps"], info["laps"][0].astype(f)),
-                lap_time=jnp.where(live & first_lap, info["lap_time"][0], rec["lap_time"]),
-                best_lap_time=jnp.where(live & lap_done, best, rec["best_lap_time"]),
-                distance=upd(rec["distance"], st2.race_pos[0] - st2.start_pos[0]),
-                time=upd(rec["time"], info["time"]),
-            )
+            upd = lambda old, new: jnp.where(live & done, new, old)
+            rec = {
+                "done": rec["done"] | done,
+                "crashed": upd(rec["crashed"], info["terminated"][0].astype(f)),
+                "collision": upd(rec["collision"], info["terminated"].any().astype(f)),
+                "car_collision": upd(rec["car_collision"], info["car_collision"].any().astype(f)),
+                "ahead": upd(rec["ahead"], (st2.lead[0] & ~info["terminated"][0]).astype(f)),
+                "overtakes": upd(rec["overtakes"], info["overtakes"][0].astype(f)),
+                "laps": upd(rec["laps"], info["laps"][0].astype(f)),
+                "lap_time": jnp.where(live & first_lap, info["lap_time"][0], rec["lap_time"]),
+                "best_lap_time": jnp.where(live & lap_done, best, rec["best_lap_time"]),
+                "distance": upd(rec["distance"], st2.race_pos[0] - st2.start_pos[0]),
+                "time": upd(rec["time"], info["time"]),
+            }
             return (st2, rec), None
 
         (_, rec), _ = jax.lax.scan(body, (st, rec0), jax.random.split(key, steps))

@@ -28,8 +28,15 @@ import numpy as np
 
 from jaxrace.config import SWEEP_KEYS, Config, ConfigError, HyperParams
 
-__all__ = ["parse_grid", "grid_settings", "hparams_for", "run_sweep", "SweepResult",
-           "summarize", "write_results"]
+__all__ = [
+    "SweepResult",
+    "grid_settings",
+    "hparams_for",
+    "parse_grid",
+    "run_sweep",
+    "summarize",
+    "write_results",
+]
 
 
 def parse_grid(items) -> dict[str, list[float]]:
@@ -75,6 +82,7 @@ class SweepResult:
     seeds: list[int]
     metrics: dict[str, np.ndarray]  # (S, num_seeds, num_updates)
     final_params: object  # params pytree with leading (S, num_seeds) axes (host numpy)
+    final_obs_norm: object = None  # RunningStats with leading (S, num_seeds) axes
 
 
 def run_sweep(cfg: Config, settings: list[dict[str, float]], num_seeds: int = 1, tracks=None,
@@ -116,9 +124,9 @@ def run_sweep(cfg: Config, settings: list[dict[str, float]], num_seeds: int = 1,
         bar.close()
     metrics = {key: np.concatenate([o[key] for o in out], axis=1) for key in out[0]}
     metrics = {key: v.reshape((s_n, num_seeds) + v.shape[1:]) for key, v in metrics.items()}
-    params = jax.device_get(state.params)
-    params = jax.tree.map(lambda x: x.reshape((s_n, num_seeds) + x.shape[1:]), params)
-    return SweepResult(cfg, settings, seeds, metrics, params)
+    split = lambda t: jax.tree.map(
+        lambda x: x.reshape((s_n, num_seeds) + x.shape[1:]), jax.device_get(t))
+    return SweepResult(cfg, settings, seeds, metrics, split(state.params), split(state.obs_norm))
 
 
 def _tail_mean(x: np.ndarray) -> float:

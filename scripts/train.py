@@ -359,7 +359,7 @@ def main(argv=None) -> int:
             try:
                 plot_curves(csv_path, out / "curves.png")
                 result["plot"] = str(out / "curves.png")
-            except Exception as e:  # a plot must never lose a run's result
+            except Exception as e:  # noqa: BLE001  (a plot must never lose a run's result)
                 log(f"plot failed: {e}")
     if not args.fused and n_run:
         result["rollout_s"] = round(phase_s["rollout"], 3)

@@ -23,8 +23,13 @@ import pytest
 
 from jaxrace import checkpoint as ckpt
 from jaxrace import obs_layout as OL
-from jaxrace.config import Config, ConfigError, HyperParams, enable_compilation_cache, \
-    parse_overrides
+from jaxrace.config import (
+    Config,
+    ConfigError,
+    HyperParams,
+    enable_compilation_cache,
+    parse_overrides,
+)
 from jaxrace.networks import ActorCritic, make_dist
 from jaxrace.ppo import PPO, compute_gae
 
@@ -191,7 +196,7 @@ def small():
 
 
 def test_first_step_after_init_is_invalid_reset(small):
-    cfg, ppo, _, state0, ro = small
+    cfg, _, _, state0, ro = small
     assert bool(np.all(np.asarray(state0.env_state.done)))
     _, traj, last_value, _, _, _ = ro(state0)
     valid = np.asarray(traj.valid)
@@ -201,7 +206,7 @@ def test_first_step_after_init_is_invalid_reset(small):
 
 
 def test_training_improves_return(small):
-    cfg, ppo, chunk, state, _ = small
+    cfg, _, chunk, state, _ = small
     state, m = chunk(state, cfg.num_updates)
     assert np.all(np.isfinite(m["loss"]))
     first, last = m["reward"][1:8].mean(), m["reward"][-8:].mean()
@@ -241,7 +246,7 @@ def test_checkpoint_round_trip_and_bitwise_resume(small, tmp_path):
 
 
 def test_hyperparams_are_traced(small):
-    cfg, ppo, chunk, state0, _ = small
+    cfg, _, _, state0, _ = small
     hp = HyperParams.from_config(cfg)
     assert float(hp.rewards.collision) == cfg.rew_collision
     assert float(state0.hparams.lr) == pytest.approx(cfg.lr)
@@ -278,7 +283,7 @@ def test_two_device_sharded_run():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu")
     p = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True,
-                       env=env, cwd=REPO, timeout=600)
+                       env=env, cwd=REPO, timeout=600, check=False)
     assert p.returncode == 0, p.stderr[-3000:]
     r = json.loads(p.stdout.strip().splitlines()[-1])
     assert r["devices"] == 2 and r["env_shards"] == 2 and r["env_shard_rows"] == [4, 4]
@@ -314,7 +319,8 @@ def test_train_script_interrupt_and_resume(tmp_path):
     n = r["updates"]
     cmd2 = [sys.executable, str(REPO / "scripts" / "train.py"), "--resume", str(out),
             "--no-progress", "--set", f"num_updates={n + 2}"]
-    p2 = subprocess.run(cmd2, capture_output=True, text=True, env=env, cwd=REPO, timeout=600)
+    p2 = subprocess.run(cmd2, capture_output=True, text=True, env=env, cwd=REPO, timeout=600,
+                        check=False)
     assert p2.returncode == 0, p2.stderr[-3000:]
     r2 = json.loads(p2.stdout.strip().splitlines()[-1])
     assert r2["updates"] == n + 2 and not r2["interrupted"]

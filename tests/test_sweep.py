@@ -16,7 +16,7 @@ from jaxrace.sweep import grid_settings, parse_grid, run_sweep, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 GRID = ["lr=1e-4,2e-3"]
-OVER = dict(num_updates=6, chunk_updates=3)
+OVER = {"num_updates": 6, "chunk_updates": 3}
 
 
 def test_parse_grid():
@@ -47,7 +47,8 @@ def test_sweep_two_settings_two_seeds(tmp_path):
     # the vmapped lr really is per run: the Adam step size scales with it
     assert np.allclose(res.metrics["lr"][0], 1e-4) and np.allclose(res.metrics["lr"][1], 2e-3)
     paths = write_results(tmp_path, res)
-    rows = list(csv.DictReader(open(paths["csv"])))
+    with open(paths["csv"]) as f:
+        rows = list(csv.DictReader(f))
     assert [float(r["lr"]) for r in rows] == [1e-4, 2e-3]
     doc = json.loads(Path(paths["json"]).read_text())
     assert len(doc["runs"]) == 4 and len(paths["png"]) == 2
@@ -59,13 +60,13 @@ def test_sweep_script(tmp_path):
     cmd = [sys.executable, str(REPO / "scripts" / "sweep.py"), "--config", "test", "--grid",
            *GRID, "--seeds", "2", "--out", str(out), "--no-progress", "--set",
            *(f"{k}={v}" for k, v in OVER.items())]
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=900)
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=900, check=False)
     assert p.returncode == 0, p.stderr[-3000:]
     r = json.loads(p.stdout.strip().splitlines()[-1])
     assert r["runs"] == 4 and Path(r["csv"]).is_file() and Path(r["json"]).is_file()
     assert all(Path(x).is_file() for x in r["png"])
     bad = subprocess.run([sys.executable, str(REPO / "scripts" / "sweep.py"), "--config", "test",
                           "--grid", "hidden=8,16", "--out", str(out)], capture_output=True,
-                         text=True, cwd=REPO, timeout=300)
+                         text=True, cwd=REPO, timeout=300, check=False)
     assert bad.returncode == 2 and "cannot sweep 'hidden'" in bad.stderr
 
