@@ -82,7 +82,7 @@ class Config:
     update_epochs: int = 4
     num_minibatches: int = 4
     lr: float = 3e-4
-    anneal_lr: bool = True  # linear decay to 0 over num_updates
+    anneal_lr: bool = True  # linear decay to 0 over num_updates (or the max_minutes horizon)
     adam_eps: float = 1e-5
     max_grad_norm: float = 0.5
     gamma: float = 0.99
@@ -251,7 +251,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"num_envs": 64, "num_steps": 32, "num_updates": 150, "num_minibatches": 4,
               "update_epochs": 4, "max_time": 15.0, "lr": 5e-4, "chunk_updates": 5,
               "pursuit_frac": 0.5, "opp_speed": (1.0, 2.0), "rew_collision": -100.0},
-    "cpu": {"num_envs": 256, "num_steps": 32, "num_updates": 1500, "num_minibatches": 4,
+    "cpu": {"num_envs": 256, "num_steps": 32, "num_updates": 1500, "num_minibatches": 5,
             "update_epochs": 4, "max_time": 40.0, "lr": 3e-4, "ent_coef": 0.0,
             "chunk_updates": 10, "pursuit_frac": 0.75, "opp_speed": (1.0, 2.0),
             "start_gap": (1.0, 10.0), "rew_collision": -100.0, "max_minutes": 19.0},

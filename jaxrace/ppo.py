@@ -188,6 +188,15 @@ class PPO:
 
     tracks: a TrackSet to train on (default: load Config.track). All public methods are pure and
     jittable; with num_devices > 1 they are shard_map-wrapped over `self.mesh`.
+
+    Per-update metrics (`update` returns a dict of scalars; NaN where no episode ended):
+    episode stats of car 0 over the episodes that ended in the rollout -- episodes (count),
+    return (env reward units), length (steps), laps, lap_time (s, of the last completed lap),
+    overtakes, crash (car 0 crashed), collisions (any car crashed), car_collisions, ahead (car 0
+    leads at the end and did not crash); pp_ahead / pp_collisions: the same in scripted-opponent
+    envs; reward: mean scaled reward per valid learner step; and the learner's loss, pg_loss,
+    v_loss, entropy, approx_kl, clip_frac, grad_norm (before clipping), lr (the annealed step
+    size), std (mean action std), explained_var.
     """
 
     def __init__(self, config: Config, tracks=None):

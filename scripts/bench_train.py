@@ -7,7 +7,8 @@ seconds. agent-steps = envs x cars x steps per update (self-play: every car-step
 The rollout and learning phases are also timed apart (separately jitted functions).
 The last line printed is one JSON object.
 
-    python scripts/bench_train.py --json [--track default] [--sizes 64,256,1024]
+    python scripts/bench_train.py --json [--track default] [--sizes 128,256,512]
+                                  [--opponent self|pursuit] [--steps 32] [--epochs 4]
 """
 
 from __future__ import annotations
@@ -71,10 +72,14 @@ def bench(cfg: Config, tracks, chunk: int, min_time: float, phases: bool) -> dic
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--track", default="default")
-    ap.add_argument("--sizes", default="64,256,1024", help="env counts, comma-separated")
+    ap.add_argument("--sizes", default="128,256,512", help="env counts, comma-separated")
     ap.add_argument("--steps", type=int, default=32, help="rollout horizon")
     ap.add_argument("--epochs", type=int, default=4)
-    ap.add_argument("--minibatches", type=int, default=4)
+    ap.add_argument("--minibatches", type=int, default=None,
+                    help="minibatches per epoch (default: rows per update / --minibatch-rows)")
+    ap.add_argument("--minibatch-rows", type=int, default=2048,
+                    help="target minibatch size (2048 rows is where XLA:CPU's fwd+bwd of the "
+                         "256-256 MLPs is fastest per row)")
     ap.add_argument("--chunk", type=int, default=2, help="updates per jitted call")
     ap.add_argument("--opponent", choices=("self", "pursuit"), default="self",
                     help="self: both cars learn; pursuit: car 1 is scripted")
@@ -90,9 +95,12 @@ def main():
     results = []
     for n in (int(s) for s in args.sizes.split(",")):
         cfg = Config(track=(args.track,), num_envs=n, num_steps=args.steps,
-                     update_epochs=args.epochs, num_minibatches=args.minibatches,
-                     hidden=(256, 256), pursuit_frac=1.0 if args.opponent == "pursuit" else 0.0,
+                     update_epochs=args.epochs, num_minibatches=1, hidden=(256, 256),
+                     pursuit_frac=1.0 if args.opponent == "pursuit" else 0.0,
                      num_updates=1000).replace(**parse_overrides(args.set))
+        mbs = args.minibatches or max(1, round(cfg.learner_rows * cfg.num_steps
+                                               / args.minibatch_rows))
+        cfg = cfg.replace(num_minibatches=mbs)
         r = bench(cfg, tracks, args.chunk, args.min_time, not args.no_phases)
         results.append(r)
         if not args.json:

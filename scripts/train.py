@@ -219,6 +219,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     phase_s = {"rollout": 0.0, "learn": 0.0}
+    late_compile_s = [0.0]
     if args.fused:  # one program of k updates per call
         chunk_jit = jax.jit(ppo.train_chunk, static_argnums=1)
         compiled = {}
@@ -226,8 +227,10 @@ def main(argv=None) -> int:
         compiled[k0] = chunk_jit.lower(state, k0).compile()
 
         def run_chunk(state, k):
-            if k not in compiled:
+            if k not in compiled:  # e.g. a shorter last chunk; its compile is not run time
+                t_c = time.perf_counter()
                 compiled[k] = chunk_jit.lower(state, k).compile()
+                late_compile_s[0] += time.perf_counter() - t_c
             return compiled[k](state)
     else:  # rollout and learning as two programs, timed apart, k of each per chunk
         ro, le = ppo.timing_fns()
@@ -275,9 +278,10 @@ def main(argv=None) -> int:
             k = min(cfg.chunk_updates, stop_at - done)
             t0 = time.perf_counter()
             saved_phase = dict(phase_s)
+            c0 = late_compile_s[0]
             new_state, m = run_chunk(state, k)
             m = jax.device_get(m)
-            dt = time.perf_counter() - t0
+            dt = time.perf_counter() - t0 - (late_compile_s[0] - c0)
             bad = ~(np.isfinite(m["loss"]) & np.isfinite(m["grad_norm"]))
             if bad.any():
                 nonfinite = done + int(np.argmax(bad)) + 1
@@ -340,7 +344,7 @@ def main(argv=None) -> int:
     result = {
         "preset": args.preset, "updates": done, "agent_steps": done * agent_steps,
         "agent_steps_per_s": None, "rollout_s": None, "update_s": None,
-        "train_run_s": round(run_s, 3), "compile_s": round(compile_s, 3),
+        "train_run_s": round(run_s, 3), "compile_s": round(compile_s + late_compile_s[0], 3),
         "final_return": None, "checkpoint": str(ck_path), "metrics_csv": str(csv_path),
         "interrupted": interrupted, "nonfinite_update": nonfinite,
     }

@@ -330,3 +330,20 @@ def test_train_script_interrupt_and_resume(tmp_path):
     rows = csv_path.read_text().splitlines()
     assert len(rows) == n + 3  # header + one row per update, no duplicates
     assert (out / "curves.png").is_file()
+
+
+def test_train_script_stops_on_nonfinite_loss(tmp_path):
+    """An absurd learning rate blows the weights up: training stops at the first non-finite
+    update (exit 3), reports it, and the checkpoint stays at the last good update."""
+    out = tmp_path / "nan"
+    cmd = [sys.executable, str(REPO / "scripts" / "train.py"), "--preset", "test", "--out",
+           str(out), "--no-progress", "--set", "lr=1e30", "num_updates=8", "chunk_updates=1"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO, timeout=600,
+                       check=False)
+    assert p.returncode == 3, p.stderr[-3000:]
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    bad = r["nonfinite_update"]
+    assert bad is not None and 1 <= bad <= 8 and r["updates"] == bad - 1
+    assert ckpt.load_meta(out / "checkpoint")["update"] == bad - 1
+    assert "non-finite loss at update" in p.stderr
