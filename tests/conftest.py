@@ -8,6 +8,13 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+# A private persistent compilation cache per test session: cheap recompiles in the test's own
+# subprocesses, and no sharing of a cache directory with other processes running at the same time.
+if "JAXRACE_JIT_CACHE" not in os.environ:
+    import tempfile
+
+    os.environ["JAXRACE_JIT_CACHE"] = tempfile.mkdtemp(prefix="jaxrace-xla-")
 SHARED = Path(os.environ.get("JAXRACE_SHARED", REPO.parent / "shared"))
 
 

@@ -60,7 +60,7 @@ def test_sweep_script(tmp_path):
     cmd = [sys.executable, str(REPO / "scripts" / "sweep.py"), "--config", "test", "--grid",
            *GRID, "--seeds", "2", "--out", str(out), "--no-progress", "--set",
            *(f"{k}={v}" for k, v in OVER.items())]
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=900, check=False)
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300, check=False)
     assert p.returncode == 0, p.stderr[-3000:]
     r = json.loads(p.stdout.strip().splitlines()[-1])
     assert r["runs"] == 4 and Path(r["csv"]).is_file() and Path(r["json"]).is_file()
