@@ -133,9 +133,10 @@ def scan_angles_ok(angle_min: float, angle_increment: float, tol: float = 0.01) 
     return bool(abs(angle_min - first) <= tol and abs(a_last - last) <= tol)
 
 
-def resample_closed_np(xy, n: int) -> tuple[np.ndarray, float]:
+def resample_closed_np(xy, n: int, return_knot_s: bool = False):
     """Resample a closed polyline (M, 2) (open form: last point != first) at n points evenly
-    spaced in arc length: (points (n, 2) m, lap length m).
+    spaced in arc length: (points (n, 2) m, lap length m), plus the arc length of each kept
+    input point (m) with `return_knot_s`. The env's tracks (`jaxrace.track`) use it too.
 
     numpy-only twin of `jaxrace.track.resample_closed` (periodic cubic spline through the input
     points, knots at chord lengths, arc length refined on a 20x dense evaluation), so a raceline
@@ -162,6 +163,8 @@ def resample_closed_np(xy, n: int) -> tuple[np.ndarray, float]:
     length = float(s_true[-1])
     target = np.arange(n) * length / n
     param = np.interp(target, s_true, dense)
+    if return_knot_s:
+        return spline(param), length, np.interp(s[:-1], dense, s_true)
     return spline(param), length
 
 

@@ -46,6 +46,16 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, png, dpi: int) -> Path:
+    """Lay out, write (creating the folder) and close a figure; returns the path."""
+    fig.tight_layout()
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=dpi)
+    plt.close(fig)
+    return png
+
+
 def _map_extent(track):
     m = track.map
     h, w = m.free.shape
@@ -116,12 +126,7 @@ def plot_trajectory(track, trace, png, title: str = "") -> Path:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title or f"{track.name}: episode trajectory", fontsize=10)
-    fig.tight_layout()
-    png = Path(png)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=90)
-    plt.close(fig)
-    return png
+    return _save(plt, fig, png, dpi=90)
 
 
 def _box(pose):
@@ -285,12 +290,7 @@ def plot_training_curves(csv_path, out_png, panels=TRAIN_PANELS, smooth: int = 0
         ax.set_xlabel(xkey or "row")
     for ax in list(axes.flat)[len(have):]:
         ax.axis("off")
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=80)
-    plt.close(fig)
-    return out_png
+    return _save(plt, fig, out_png, dpi=80)
 
 
 def plot_sweep_comparison(results_json, out_png, keys=("return", "ahead", "collisions")) -> Path:
@@ -318,12 +318,7 @@ def plot_sweep_comparison(results_json, out_png, keys=("return", "ahead", "colli
         ax.bar(xs, np.nan_to_num(mu), yerr=np.nan_to_num(sd), capsize=3, color="tab:blue")
         ax.set_xticks(xs, names, fontsize=7)
         ax.set_title(f"final {k} (mean +- std over seeds)", fontsize=9)
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=80)
-    plt.close(fig)
-    return out_png
+    return _save(plt, fig, out_png, dpi=80)
 
 
 def plot_metric_bars(rows: list[dict], out_png, keys=("overtake_success", "collision_rate",
@@ -343,9 +338,4 @@ def plot_metric_bars(rows: list[dict], out_png, keys=("overtake_success", "colli
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("fraction of episodes")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=80)
-    plt.close(fig)
-    return out_png
+    return _save(plt, fig, out_png, dpi=80)

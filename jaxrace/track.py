@@ -115,31 +115,13 @@ class TrackSet:
 def resample_closed(xy: np.ndarray, n: int) -> tuple[np.ndarray, float, np.ndarray]:
     """Resample a closed polyline (M, 2) (open representation) at n points evenly in arc length.
 
-    Returns (points (n, 2), lap length (m), the arc length of each input point (M,)).
-    Uses a periodic cubic spline through the input points.
+    Returns (points (n, 2), lap length (m), the arc length of each input point (M,)). A periodic
+    cubic spline through the input points; the numpy-only implementation lives in
+    `jaxrace.inference` so that the car resamples a raceline exactly as the env does.
     """
-    from scipy.interpolate import CubicSpline
+    from jaxrace.inference import resample_closed_np
 
-    xy = np.asarray(xy, dtype=np.float64)
-    closed = np.concatenate([xy, xy[:1]])
-    seg = np.hypot(*np.diff(closed, axis=0).T)
-    if np.any(seg <= 0):
-        keep = np.append(seg > 1e-9, True)[:-1]
-        xy = xy[keep]
-        closed = np.concatenate([xy, xy[:1]])
-        seg = np.hypot(*np.diff(closed, axis=0).T)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    spline = CubicSpline(s, closed, bc_type="periodic")
-    # refine the arc length with a dense evaluation of the spline itself
-    dense = np.linspace(0.0, s[-1], 20 * len(xy) + 1)
-    pts = spline(dense)
-    ds_dense = np.hypot(*np.diff(pts, axis=0).T)
-    s_true = np.concatenate([[0.0], np.cumsum(ds_dense)])
-    length = float(s_true[-1])
-    target = np.arange(n) * length / n
-    param = np.interp(target, s_true, dense)
-    s_in = np.interp(s[:-1], dense, s_true)
-    return spline(param), length, s_in
+    return resample_closed_np(xy, n, return_knot_s=True)
 
 
 def _line_from_raceline(raceline: np.ndarray, sdf: np.ndarray, m: OccupancyMap, n: int):
