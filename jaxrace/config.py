@@ -50,7 +50,12 @@ class Config:
     num_agents: int = 2  # cars per env (1 = single-car racing)
     max_time: float = 30.0  # s, episode time limit (truncation, bootstrapped)
     substeps: int = 5  # physics steps of 0.01 s per control step
-    lidar_iterations: int = 24  # ray-marching budget per beam
+    # LiDAR marching budget (jaxrace.lidar): steps for every beam, then more for up to a quarter
+    # of them. The default gives converged ranges (as a real LiDAR); a truncated budget reads
+    # long grazing beams short, and a policy trained on that crashed 95% of runs once the ranges
+    # were exact (24 plain steps: 1.1% of beams >0.5 m short on the default track)
+    lidar_iterations: int = 12
+    lidar_refine_iterations: int = 36
     speed_max: float = 3.0  # m/s, the speed action +1 maps to
     start_gap: tuple[float, float] = (1.0, 10.0)  # m, range of the second car's head start
     start_swap_prob: float = 0.5  # chance the cars swap start slots (self-play / pool envs)
@@ -129,6 +134,9 @@ class Config:
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 err(f"{k} must be an integer >= 1, got {v!r}")
+        v = self.lidar_refine_iterations
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            err(f"lidar_refine_iterations must be an integer >= 0, got {v!r}")
         pos = ("max_time", "speed_max", "lr", "adam_eps", "max_grad_norm", "clip_eps",
                "reward_scale", "obs_clip", "opp_lookahead")
         for k in pos:
@@ -210,6 +218,9 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> Config:
+        d = dict(d)
+        if "lidar_iterations" in d and "lidar_refine_iterations" not in d:
+            d["lidar_refine_iterations"] = 0  # saved before the field existed: plain marching
         return cls().replace(**d)
 
     # derived sizes ------------------------------------------------------------------------------

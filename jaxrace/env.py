@@ -58,9 +58,9 @@ class EnvConfig:
     integrator: str = "rk4"
     model: str = "st"
     scan_mode: str = "obs"  # "obs": only the 108 observed beams; "full": all 1080 (info["scan"])
-    # LiDAR marching budget (see jaxrace.lidar). None = the mode's default: "obs" runs 16 plain
-    # steps per beam (the per-scan gather of unfinished beams costs more than it saves on 108
-    # beams); "full" runs the parity-grade 12 steps + 36 more for up to 25% of the beams.
+    # LiDAR marching budget (see jaxrace.lidar). None = the default of both modes: the
+    # parity-grade 12 steps + 36 more for up to 25% of the beams (converged ranges, as a real
+    # LiDAR gives; a truncated budget reads long grazing beams short, a bias a policy learns).
     lidar_iterations: int | None = None
     lidar_refine_iterations: int | None = None
     lidar_refine_fraction: float = 0.25
@@ -84,9 +84,9 @@ class EnvConfig:
     @property
     def lidar_spec(self) -> lidar.LidarSpec:
         obs = self.scan_mode == "obs"
-        it = self.lidar_iterations if self.lidar_iterations is not None else (16 if obs else 12)
+        it = self.lidar_iterations if self.lidar_iterations is not None else 12
         ref = self.lidar_refine_iterations
-        ref = ref if ref is not None else (0 if obs else 36)
+        ref = ref if ref is not None else 36
         return lidar.LidarSpec(num_beams=OL.NUM_BEAMS_FULL, fov=OL.FOV, max_range=OL.RANGE_CLIP,
                                stride=OL.BEAM_STRIDE if obs else 1, iterations=it,
                                refine_iterations=ref, refine_fraction=self.lidar_refine_fraction)

@@ -149,9 +149,10 @@ def eval_env(tracks, policy: Policy | None = None, scan_mode: str = "obs",
     speed_max, mt = 3.0, 30.0
     if policy is not None and policy.config is not None:
         c = policy.config
-        kw = {"substeps": c.substeps}
-        if scan_mode == "obs":
-            kw["lidar_iterations"] = c.lidar_iterations
+        # the policy's own LiDAR budget in both modes: "full" then differs only in casting all
+        # 1080 beams (the observed ones read the same ranges as in training)
+        kw = {"substeps": c.substeps, "lidar_iterations": c.lidar_iterations,
+              "lidar_refine_iterations": c.lidar_refine_iterations}
         speed_max, mt = float(c.speed_max), float(c.max_time)
     env = RaceEnv(EnvConfig(num_agents=2, scan_mode=scan_mode, sensor_noise=sensor_noise, **kw))
     mt = float(max_time) if max_time is not None else mt

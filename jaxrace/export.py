@@ -216,12 +216,14 @@ def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = 
     track = track or cfg.track[0]
     ts, data = load_trackset([track])
     env = RaceEnv(EnvConfig(num_agents=cfg.num_agents, substeps=cfg.substeps,
-                            lidar_iterations=cfg.lidar_iterations))
+                            lidar_iterations=cfg.lidar_iterations,
+                            lidar_refine_iterations=cfg.lidar_refine_iterations))
     ep = env.default_params(ts, max_time=float(cfg.max_time), speed_max=float(cfg.speed_max))
     env_dict = {"steer_max": float(ep.steer_max), "speed_min": float(ep.speed_min),
                 "speed_max": float(ep.speed_max), "dt": float(ep.dt), "substeps": cfg.substeps,
                 "control_period": float(ep.dt) * cfg.substeps, "num_agents": cfg.num_agents,
-                "lidar_iterations": cfg.lidar_iterations}
+                "lidar_iterations": cfg.lidar_iterations,
+                "lidar_refine_iterations": cfg.lidar_refine_iterations}
     return dict(params=params, obs_mean=mean, obs_var=var, obs_count=count,
                 config_dict=cfg.to_dict(), env_dict=env_dict,
                 raceline_xy=np.asarray(ts.line_xy[0]), raceline_length=float(ts.length[0]),

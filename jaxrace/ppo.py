@@ -209,7 +209,8 @@ class PPO:
             tracks, _ = load_trackset(list(cfg.track))
         self.tracks = tracks
         self.env = RaceEnv(EnvConfig(num_agents=cfg.num_agents, substeps=cfg.substeps,
-                                     lidar_iterations=cfg.lidar_iterations))
+                                     lidar_iterations=cfg.lidar_iterations,
+                                     lidar_refine_iterations=cfg.lidar_refine_iterations))
         self.n = cfg.envs_per_device
         self.n_pp, self.n_pool, self.n_self = cfg.env_split()
         self.A = cfg.num_agents

@@ -59,7 +59,8 @@ def simulate(policy: Policy, track: str, envs: int, steps: int, seed: int) -> di
 
     ts, _ = load_trackset([track])
     env_meta = policy.meta.get("env", {})
-    kw = {k: env_meta[k] for k in ("substeps", "lidar_iterations") if k in env_meta}
+    kw = {k: env_meta[k] for k in ("substeps", "lidar_iterations", "lidar_refine_iterations")
+          if k in env_meta}
     env = RaceEnv(EnvConfig(num_agents=2, scan_mode="full", **kw))
     params = env.default_params(ts, max_time=1e4, steer_max=policy.steer_max,
                                 speed_min=policy.speed_min, speed_max=policy.speed_max)

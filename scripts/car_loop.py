@@ -81,7 +81,8 @@ def main(argv=None) -> int:
               "on the env's line of this track")
     two = args.opponent == "pursuit"
     em = pol.meta.get("env", {})
-    kw = {k: em[k] for k in ("substeps", "lidar_iterations") if k in em}
+    kw = {k: em[k] for k in ("substeps", "lidar_iterations", "lidar_refine_iterations")
+          if k in em}
     env = RaceEnv(EnvConfig(num_agents=2 if two else 1, scan_mode="full", **kw))
     params = env.default_params(ts, max_time=args.time, steer_max=pol.steer_max,
                                 speed_min=pol.speed_min, speed_max=pol.speed_max,

@@ -59,6 +59,11 @@ def main(argv=None) -> int:
     ap.add_argument("--plot", default=None, help="write a PNG of estimate/sensors/truth")
     ap.add_argument("--smoother", action="store_true", help="also score the offline RTS smoother")
     ap.add_argument("--json", action="store_true", help="print the JSON summary as last line")
+    ap.add_argument("--warmup", type=float, default=1.0,
+                    help="--episodes: seconds after each track's first initialisation left out "
+                    "of the 10 Hz UKF score (as the real-log scoring skips its first second)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="--episodes: processes for the (numpy) filter pass")
     ap.add_argument("--calibrate", action="store_true",
                     help="re-run the calibration on this log and print the chosen settings")
     a = ap.parse_args(argv)
@@ -139,7 +144,8 @@ def _episodes(ap, a) -> int:
     seed = 0 if a.seed is None else a.seed
     track = a.track or S.default_track()
     try:
-        summ, kept = S.run_study(a.episodes, track, seed=seed)
+        summ, kept = S.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
+                                 workers=a.workers)
     except (ValueError, OSError) as e:
         ap.error(str(e))
     dt = time.time() - t0
@@ -147,11 +153,19 @@ def _episodes(ap, a) -> int:
     print(f"{summ['episodes']} simulated episodes on {track} (seed {seed}, {dt:.0f} s; "
           f"{summ['crashed']} ended early by a crash)")
     print("RMSE x / y [m], ego frame (single sensors on their own measurements, "
-          "UKF at 10 Hz):")
+          f"UKF at 10 Hz from {summ['warmup_s']:g} s after acquisition):")
     for k in ("lidar", "depth", "yolo", "ukf"):
         raw = summ["rmse_raw"].get(k)
         extra = f"   (raw r(cos, sin): {raw[0]:.4f} / {raw[1]:.4f})" if raw else ""
         print(f"  {k:6s} {r[k][0]:.4f} / {r[k][1]:.4f}   n={n[k]}{extra}")
+    w = summ["ukf_with_warmup"]
+    print(f"  ukf incl. warm-up {w[0]:.4f} / {w[1]:.4f}   n={n['ukf'] + n['ukf_warmup']}")
+    w = summ["ukf_when_ok"]
+    print(f"  ukf when flagged ok {w[0]:.4f} / {w[1]:.4f}   ({summ['ok_share']:.3f} of outputs)")
+    print("paired, on each sensor's own samples (sensor | UKF right after that update):")
+    for k, v in summ["paired"].items():
+        print(f"  {k:6s} {v['sensor'][0]:.4f} / {v['sensor'][1]:.4f} | "
+              f"{v['ukf'][0]:.4f} / {v['ukf'][1]:.4f}   n={v['n']}")
     print(f"track loss rate (10 Hz outputs > 0.5 m off) {summ['track_loss_rate']:.4f}, "
           f"longest loss {summ['max_loss_s']:.1f} s; wrong-cluster share of used LiDAR updates "
           f"{summ['wrong_cluster_share']:.4f}; mean acquisition {summ['acquisition_s']:.2f} s")
@@ -164,6 +178,13 @@ def _episodes(ap, a) -> int:
                "wrong_cluster_share": round(summ["wrong_cluster_share"], 6),
                "episodes": summ["episodes"],
                "rmse_raw": {k: [round(v, 6) for v in x] for k, x in summ["rmse_raw"].items()},
+               "ukf_with_warmup": [round(v, 6) for v in summ["ukf_with_warmup"]],
+               "ukf_when_ok": [round(v, 6) for v in summ["ukf_when_ok"]],
+               "ok_share": round(summ["ok_share"], 6),
+               "paired": {k: {"sensor": [round(x, 6) for x in v["sensor"]],
+                              "ukf": [round(x, 6) for x in v["ukf"]], "n": v["n"]}
+                          for k, v in summ["paired"].items()},
+               "warmup_s": summ["warmup_s"],
                "max_loss_s": summ["max_loss_s"], "crashed": summ["crashed"], "n": n,
                "seed": seed, "seconds": round(dt, 1)}
         print(json.dumps(_finite(out)))

@@ -57,7 +57,8 @@ def random_inputs(track: str, seed: int, hidden, head_scale: float, activation: 
     d = EnvParams.__dataclass_fields__
     env = {"steer_max": d["steer_max"].default, "speed_min": d["speed_min"].default,
            "speed_max": cfg.speed_max, "dt": d["dt"].default, "substeps": cfg.substeps,
-           "lidar_iterations": cfg.lidar_iterations}
+           "lidar_iterations": cfg.lidar_iterations,
+           "lidar_refine_iterations": cfg.lidar_refine_iterations}
     return dict(params=params, obs_mean=mean, obs_var=var, obs_count=1.0,
                 config_dict=cfg.to_dict(), env_dict=env, raceline_xy=np.asarray(ts.line_xy[0]),
                 raceline_length=float(ts.length[0]), track=track,

@@ -241,3 +241,17 @@ def test_randomization_and_full_scan(ring):
     dropped = ~np.isfinite(np.asarray(info["scan"]))
     assert 0.4 < dropped.mean() < 0.6
     assert np.all(obs[:, :108] <= 1.0)  # dropped beams read as the range clip
+
+
+def test_obs_and_full_modes_read_the_same_beams(ring):
+    """The observed beams come out the same whether only they are cast ("obs") or all 1080
+    ("full"): one marching budget, so a policy sees in evaluation what it saw in training."""
+    ts, _ = ring
+    obs = {}
+    for mode in ("obs", "full"):
+        e = RaceEnv(EnvConfig(scan_mode=mode))
+        p = e.default_params(ts)
+        o, _ = jax.jit(jax.vmap(e.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(3), 8), p)
+        obs[mode] = np.asarray(o)
+    sl = slice(*OL.SCAN)
+    assert np.abs(obs["obs"][..., sl] - obs["full"][..., sl]).max() < 1e-5

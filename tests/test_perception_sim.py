@@ -79,19 +79,32 @@ def test_streams_have_configured_rates(episodes, results):
 
 
 def test_fused_vs_single_sensors_and_no_wall_lock(results):
-    """The 10 Hz fused estimate beats YOLO in x and y. KNOWN GAP (issue 7's target not met
-    yet): scored at every 10 Hz output, i.e. also 0.1-0.6 s after the last LiDAR return, it
-    does not beat the LiDAR (scored only at its own returns) nor, on some runs, depth; pinned
-    here within 1.7x of the best single sensor per axis."""
+    """On each sensor's own samples the fused estimate beats that sensor in x and y; the 10 Hz
+    output (also predicted up to 0.7 s past the last detection) beats YOLO and stays within
+    1.3x of the best single sensor per axis (issue 7: on the study's tracks it does not beat
+    every sensor in every axis at 10 Hz; see the closing note)."""
     summ = S.summarize(results, cfg=CFG)
     rm = summ["rmse"]
+    for name, v in summ["paired"].items():
+        assert v["n"] > 10, (name, v)
+        for a in (0, 1):
+            assert v["ukf"][a] < v["sensor"][a], (name, a, v)
     for a in (0, 1):
         assert rm["ukf"][a] < rm["yolo"][a], (a, rm)
         best = min(rm[k][a] for k in ("lidar", "depth", "yolo"))
-        assert rm["ukf"][a] < 1.7 * best, (a, rm)
+        assert rm["ukf"][a] < 1.3 * best, (a, rm)
     assert summ["wrong_cluster_share"] <= 0.02
     assert summ["track_loss_rate"] <= 0.02
-    assert summ["n"]["ukf"] >= 0.95 * sum(len(r.out_t) for r in results)
+    n = summ["n"]
+    assert n["ukf"] + n["ukf_warmup"] >= 0.95 * sum(len(r.out_t) for r in results)
+    assert summ["ukf_when_ok"][0] <= rm["ukf"][0] + 1e-9 or summ["ok_share"] > 0.9
+    with pytest.raises(ValueError, match="warmup_s"):
+        S.summarize(results, cfg=CFG, warmup_s=-1.0)
+
+
+def test_ct_needs_world_ego_motion():
+    with pytest.raises(ValueError, match="corotating"):
+        S.OpponentEstimator(cfg=dataclasses.replace(CFG, ego_motion="corotating"))
 
 
 def test_closed_loop_estimator_close_to_truth(episodes):

@@ -239,11 +239,11 @@ def test_output_times_prediction():
     assert np.allclose(rep.out_x[late, 0], 2.0 + 0.5 * rep.out_t[late], atol=0.03)
 
 
-@pytest.mark.parametrize("bias_states", [False, True])
-def test_jax_step_matches_numpy_and_vmaps(bias_states):
+@pytest.mark.parametrize("bias_states,model", [(False, "cv"), (True, "cv"), (True, "ct")])
+def test_jax_step_matches_numpy_and_vmaps(bias_states, model):
     jax = pytest.importorskip("jax")
     jnp = jax.numpy
-    s = _settings(bias_states=bias_states)
+    s = _settings(bias_states=bias_states, motion_model=model)
     rng = np.random.default_rng(2)
     evs = []
     for i in range(25):
@@ -296,3 +296,110 @@ def test_settings_validation():
         PoseSettings(camera_mount=(0.0, 0.0))
     with pytest.raises(ValueError, match="alpha"):
         U.merwe_weights(4, 0.0, 2.0, 0.0)
+
+
+# ----------------------------------------------------------------------------- coordinated turn
+def test_ct_transition_integrates_the_arc_and_tends_to_cv():
+    x = np.array([1.0, -0.5, 2.0, 0.3, 0.8, 0.07])  # + one trailing (bias) state
+    dt, n = 0.6, 20000
+    ref = x[:5].copy()
+    h = dt / n
+    for _ in range(n):  # midpoint integration of p' = v, v' = omega x v
+        v = ref[2:4]
+        w = ref[4]
+        vm = v + 0.5 * h * w * np.array([-v[1], v[0]])
+        ref[:2] += h * vm
+        ref[2:4] = v + h * w * np.array([-vm[1], vm[0]])
+    out = U.ct_transition(x, dt)
+    assert np.abs(out[:5] - ref).max() < 1e-6 and out[5] == x[5]
+    assert np.hypot(*out[2:4]) == pytest.approx(np.hypot(*x[2:4]))  # speed kept
+    x0 = x.copy()
+    x0[4] = 1e-7
+    cv = U.cv_transition(np.delete(x0, 4), dt)
+    assert np.abs(np.delete(U.ct_transition(x0, dt), 4) - cv).max() < 1e-6
+
+
+def test_ct_predict_matches_filterpy():
+    fp = pytest.importorskip("filterpy.kalman")
+    s = _settings(motion_model="ct", bias_states=False, q_acc=0.01, q_omega=0.2)
+    x0 = np.array([2.0, 0.5, 1.5, 0.2, 0.6])
+    P0 = np.diag([0.05, 0.04, 0.2, 0.2, 0.3])
+    sp = fp.MerweScaledSigmaPoints(5, s.alpha, s.beta, s.kappa)
+    f = fp.UnscentedKalmanFilter(5, 2, 0.1, lambda c: c[:2],
+                                 lambda c, dt: U.ct_transition(c, dt), sp)
+    f.x, f.P, f.R = x0.copy(), P0.copy(), np.diag([0.04 ** 2] * 2)
+    x, P = x0, P0
+    for dt, z in ((0.1, [2.16, 0.55]), (0.4, [2.75, 0.71]), (0.25, [3.1, 0.85])):
+        f.Q = U.process_noise(dt, s)
+        f.predict(dt=dt)
+        f.update(np.array(z))
+        x, P = U.ukf_predict(x, P, lambda c, dt=dt: U.transition(c, dt, s), U.process_noise(dt, s),
+                             s.alpha, s.beta, s.kappa)
+        x, P, _ = U.ukf_update(x, P, np.array(z), lambda c: c[:, :2], f.R, s.alpha, s.beta,
+                               s.kappa)
+        assert np.abs(f.x - x).max() < 1e-9 and np.abs(f.P - P).max() < 1e-9
+
+
+def test_ct_tracker_follows_a_circle_better_than_cv():
+    """An opponent on a 2 m circle at 2 m/s, LiDAR centres at 4 Hz: the coordinated-turn track
+    predicts between detections far better than constant velocity."""
+    rng = np.random.default_rng(1)
+    err = {}
+    for model in ("cv", "ct"):
+        s = _settings(motion_model=model, bias_states=False, q_acc=0.01, q_omega=0.03,
+                      q_pos=1e-6, v0_sigma=2.0, omega0_sigma=1.0)
+        st = U.init_state(s)
+        e = []
+        for i in range(80):
+            t = 0.05 * i
+            p = 2.0 * np.array([math.sin(t), 1.0 - math.cos(t)]) + [1.0, 0.0]
+            if i % 5 == 0:
+                ev = L.lidar_event(t, [p + 0.02 * rng.standard_normal(2)])
+                st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+            elif t > 2.0:
+                x, _ = U.tracker_predict(st, t, s)
+                e.append(np.hypot(*(x[:2] - p)))
+        err[model] = np.sqrt(np.mean(np.square(e)))
+    assert err["ct"] < 0.05 and err["ct"] < 0.5 * err["cv"], err
+
+
+def test_ct_turn_rate_is_bounded():
+    s = _settings(motion_model="ct", bias_states=False, omega_max=1.0, omega0_sigma=10.0)
+    st = U.init_state(s)
+    for i in range(6):  # a target jumping around a tight circle pulls omega up
+        a = 1.2 * i
+        ev = L.lidar_event(0.1 * i, [[2.0 + 0.3 * math.cos(a), 0.3 * math.sin(a)]])
+        st, x, _, _ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        assert abs(x[U.OMEGA]) <= 1.0 + 1e-12
+
+
+def test_camera_must_agree_in_bearing():
+    """A camera frame whose bearing disagrees is rejected even when its range fits (else a
+    track drifting across the line of sight would live on), and repeated such frames
+    re-initialise the track from the camera (``camera_max_rejections``)."""
+    s = _settings(bias_states=False, depth_offset=0.0, yolo_bias=0.0, camera_max_rejections=2,
+                  max_rejections=100, lost_timeout=100.0)
+    st = U.init_state(s)
+    for i in range(8):
+        ev = L.camera_event(0.3 * i, 2.0, 0.0, 2.0, s)
+        st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    flags = []
+    for i in range(8, 11):  # same range, bearing 0.5 rad off
+        ev = L.camera_event(0.3 * i, 2.0, 0.5, 2.0, s)
+        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        flags.append((bool(info.accepted), bool(info.reinit)))
+        if i < 10:  # LiDAR clusters that fit the stale track do not keep it alive
+            ev = L.lidar_event(0.3 * i + 0.1, [[2.0, 0.0]])
+            st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    assert flags == [(False, False), (False, False), (False, True)]
+    assert abs(math.atan2(x[1], x[0]) - 0.5) < 1e-6
+
+
+def test_new_settings_validation():
+    with pytest.raises(ValueError, match="motion_model"):
+        PoseSettings(motion_model="ctrv")
+    with pytest.raises(ValueError, match="camera_max_rejections"):
+        PoseSettings(camera_max_rejections=0)
+    with pytest.raises(ValueError, match="smoother needs"):
+        L.rts_smooth(L.run_events([L.lidar_event(0.1 * i, [[2.0, 0.0]]) for i in range(3)],
+                                  _settings(motion_model="ct")))

@@ -98,6 +98,19 @@ def test_config_validation_errors():
         Config(pursuit_frac=0.7, pool_frac=0.5)
     with pytest.raises(ConfigError, match="num_agents >= 2"):
         Config(num_agents=1, pursuit_frac=0.5)
+    with pytest.raises(ConfigError, match="lidar_refine_iterations"):
+        Config(lidar_refine_iterations=-1)
+
+
+def test_lidar_budget_default_and_old_configs():
+    """Training marches LiDAR to converged ranges by default; a config saved before the refine
+    budget existed loads with the plain budget it was trained with."""
+    c = Config()
+    assert (c.lidar_iterations, c.lidar_refine_iterations) == (12, 36)
+    old = {k: v for k, v in Config().to_dict().items() if k != "lidar_refine_iterations"}
+    old["lidar_iterations"] = 24
+    c2 = Config.from_dict(old)
+    assert (c2.lidar_iterations, c2.lidar_refine_iterations) == (24, 0)
     with pytest.raises(ConfigError, match="divisible by num_devices"):
         Config(num_envs=15, num_devices=2)
     with pytest.raises(ConfigError, match="opp_speed"):

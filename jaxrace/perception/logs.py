@@ -261,6 +261,10 @@ class Replay:
 
 
 def _transition_matrix(dt: float, s: PoseSettings) -> np.ndarray:
+    """Linear transition (the constant-velocity model; the RTS smoother needs it)."""
+    if s.motion_model != "cv":
+        raise ValueError(f"the RTS smoother needs the linear motion_model 'cv', got "
+                         f"{s.motion_model!r}")
     return U.cv_transition(np.eye(U.state_dim(s)), dt, s.v_damping).T
 
 
@@ -301,7 +305,8 @@ def run_events(events: Iterable[Event], s: PoseSettings = REAL_CAR, output_times
         ego = None if egos is None else egos[i]
         xpr, Ppr = (U.tracker_predict(state, e.t, s, ego) if bool(state.initialized)
                     else (_nan_state(s)))
-        F = _transition_matrix(max(e.t - float(state.t), 0.0), s)
+        F = (_transition_matrix(max(e.t - float(state.t), 0.0), s) if s.motion_model == "cv"
+             else np.full((n_x, n_x), np.nan))  # for the smoother (linear models only)
         if ego is not None:
             F = F @ U.ego_transform(np.asarray(ego, float), U.state_dim(s))
         state, x, P, info = U.tracker_step(state, e.t, e.sensor, e.Z, e.valid, e.mask, s, ego)
@@ -337,6 +342,9 @@ def rts_smooth(rep: Replay):
     standard RTS recursion applies. Segments are smoothed independently across
     re-initialisations. Returns ``(xs, Ps)`` shaped like ``rep.x``, ``rep.P``.
     """
+    if len(rep.F) and not np.all(np.isfinite(rep.F)):
+        raise ValueError("the RTS smoother needs the linear motion_model 'cv' (this replay "
+                         "used a nonlinear one)")
     xs = rep.x.copy()
     Ps = rep.P.copy()
     n = len(xs)

@@ -46,6 +46,10 @@ class PoseSettings:
     q_acc: float = 3e-4      # white-noise acceleration spectral density [m^2/s^3]  (calibrated)
     q_pos: float = 1e-4      # position random walk (uncompensated ego motion) [m^2/s]
     v_damping: float = 0.0   # velocity decay rate [1/s]; 0 = constant velocity (the paper's)
+    motion_model: str = "cv"  # "cv" constant velocity (the paper's) | "ct" coordinated turn
+    q_omega: float = 0.5     # "ct": turn-rate random walk [rad^2/s^3]
+    omega0_sigma: float = 0.5  # "ct": initial turn-rate std [rad/s]
+    omega_max: float = 3.2   # "ct": turn-rate bound [rad/s] (the env's yaw-rate scale)
     p0_sigma: float = 0.3    # initial position std [m]
     v0_sigma: float = 0.2    # initial velocity std [m/s]
     bias_states: bool = True  # online YOLO / depth range-bias states (state length 6) (calib.)
@@ -72,20 +76,31 @@ class PoseSettings:
     depth_ratio: tuple = (0.5, 1.5)        # valid if depth / r_yolo within these bounds
     # --- recovery ---------------------------------------------------------------------------
     max_rejections: int = 5                # consecutive rejected detections => lost
+    camera_max_rejections: int = 3         # consecutive rejected camera detections => lost
+    reinit_pos_std: float = 0.5            # a camera frame restarts a track this vague [m]
     lost_timeout: float = 6.0              # no accepted update for this long => lost [s]
 
     def __post_init__(self):
-        for name in ("q_acc", "q_pos", "q_bias", "v_damping", "lidar_sigma", "yolo_sigma0",
+        if self.motion_model not in ("cv", "ct"):
+            raise ValueError(f"PoseSettings.motion_model must be 'cv' or 'ct', "
+                             f"got {self.motion_model!r}")
+        for name in ("q_acc", "q_pos", "q_bias", "q_omega", "v_damping", "lidar_sigma",
+                     "yolo_sigma0",
                      "yolo_sigma_r2", "depth_sigma0", "depth_sigma_r2", "bearing_sigma"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
                 raise ValueError(f"PoseSettings.{name} must be a finite number >= 0, got {v!r}")
-        for name in ("p0_sigma", "v0_sigma", "bias0_sigma", "alpha"):
+        for name in ("p0_sigma", "v0_sigma", "bias0_sigma", "omega0_sigma", "omega_max",
+                     "reinit_pos_std", "alpha"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PoseSettings.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("lidar_mount", "camera_mount"):
             if len(getattr(self, name)) != 3:
                 raise ValueError(f"PoseSettings.{name} must be (x, y, yaw), "
+                                 f"got {getattr(self, name)!r}")
+        for name in ("max_rejections", "camera_max_rejections"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"PoseSettings.{name} must be an int >= 1, "
                                  f"got {getattr(self, name)!r}")
         if len(self.camera_gate) != 3:
             raise ValueError("PoseSettings.camera_gate must give thresholds for 1, 2, 3 dof")

@@ -29,11 +29,13 @@ predicted to a 10 Hz output grid, which is scored against the truth.
 
 Filter additions in :class:`OpponentEstimator` (on top of ``ukf.tracker_step``):
 
-* ego motion (``SimConfig.ego_motion``): ``"corotating"`` (default) moves the track into the
-  current ego frame with the odometry increment but keeps the velocity's ego-frame components,
-  i.e. assumes the opponent turns with the ego (a car ahead on the same line); ``"world"`` is
-  ``ukf.ego_motion_compensate`` (velocity = the opponent's world velocity); ``"none"`` leaves
-  ego motion to the process noise (the paper's). A new track starts at the ego's velocity.
+* ego motion (``SimConfig.ego_motion``): ``"world"`` (default) is
+  ``ukf.ego_motion_compensate`` with the odometry increment: the velocity state is the
+  opponent's own (world) velocity in the current ego frame, and with the coordinated-turn model
+  of :data:`SIM_SETTINGS` the turn rate its own yaw rate; ``"corotating"`` moves the track but
+  keeps the velocity's ego-frame components (assumes the opponent turns with the ego; constant
+  velocity model only); ``"none"`` leaves ego motion to the process noise (the paper's). A new
+  track starts at the ego's velocity.
 * wall-lock guards: LiDAR never starts a track; a scan with two or more candidates inside the
   gate is not used; a gated-out detection widens the kinematic covariance (``reject_inflation``)
   so the camera / LiDAR can pull a manoeuvring track back instead of the track being lost.
@@ -123,7 +125,8 @@ class SimConfig:
     ego_speed: tuple = (0.3, 3.0)     # ego speed limits [m/s]
     start_gap: tuple = (1.5, 3.0)     # opponent's head start along the raceline [m]
     start_speed: float = 1.0          # both cars' initial speed [m/s]
-    lookahead: float = 1.2            # pure-pursuit lookahead [m]
+    lookahead: float = 0.6            # pure-pursuit lookahead [m] (drivers.py's; 1.2 crashed
+    #                                   14 of 20 runs on the shipped default track's hairpins)
     lidar_rate: float = 1.5           # detector output rate [Hz]
     lidar_noise: float = 0.01         # scan range noise std [m]
     lidar_offset: float = 0.05        # LiDAR forward of the base [m]
@@ -133,7 +136,7 @@ class SimConfig:
     range_model: tuple = SIM_RANGE_MODEL
     output_rate: float = 10.0         # filter output / scoring rate [Hz]
     odom_noise: tuple = (0.02, 0.02)  # odometry noise std (speed [m/s], yaw rate [rad/s])
-    ego_motion: str = "corotating"    # odometry use: "none" | "world" | "corotating" (below)
+    ego_motion: str = "world"         # odometry use: "none" | "world" | "corotating" (below)
     occlusion: bool = True            # the camera does not see through walls
     detector: D.DetectorParams = D.DetectorParams(max_missing=2)
     control_dt: float = 0.05          # env control period (dt 0.01 x 5 substeps) [s]
@@ -172,13 +175,19 @@ class SimConfig:
 # camera_mount, bearing_sigma, depth_*, yolo_*) fitted by logs.sensor_fit on simulated
 # calibration episodes: calibrate_sim_settings(20, seed=1000) on the shared Spielberg map
 # (seeds disjoint from the study's; `scripts/estimate_pose.py --calibrate --episodes 20`).
-# Hand-chosen on the same episodes: q_acc (grid 0.01-1: lower tracks steady driving better,
-# higher follows turns; 0.1 with the rejection inflation of OpponentEstimator balances them),
+# Motion model: coordinated turn ("ct") in the odometry-compensated frame (SimConfig.ego_motion
+# "world"): the opponent's own speed and turn rate are nearly constant between detections,
+# while the ego-frame picture (the ego accelerating and turning) is known from odometry. q_acc
+# and q_omega chosen on calibration episodes (seed 1000, 20 runs on the shared Spielberg map
+# and 20 on tracks/default, disjoint from the study's seed-0 runs) from a grid q_acc
+# 0.0003-0.1, q_omega 0.01-2 (10 Hz RMSE, Spielberg, x / y: q_acc 0.1 cv "corotating" (the
+# previous default) 0.064 / 0.055; ct 0.01 / 0.5 0.055 / 0.048; ct 0.001 / 0.03 0.034 / 0.038).
 # bias_states off (no drifting biases in the simulation), v0_sigma (the opponent's speed
 # differs from the ego's by up to ~1 m/s), lidar_can_init off (only the camera, which
 # identifies the car, may start a track: a LiDAR cluster may be a wall).
 SIM_SETTINGS = REAL_CAR.replace(
-    q_acc=0.1, q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
+    motion_model="ct", q_acc=0.001, q_omega=0.03,
+    q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
     lost_timeout=4.0,
     lidar_mount=(0.071444, 0.0042220, -0.0013569), lidar_sigma=0.040547,
     camera_mount=(0.15, 0.0, 0.0), bearing_sigma=0.012835, depth_offset=0.29066,
@@ -404,13 +413,18 @@ class OpponentEstimator:
 
     def __init__(self, settings: PoseSettings = SIM_SETTINGS, cfg: SimConfig = SimConfig(),
                  seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.5,
-                 heading_sigma: float = 0.1, heading_min_speed: float = 0.5,
-                 reject_inflation: float = 4.0):
+                 heading_sigma: float = 0.05, heading_min_speed: float = 0.5,
+                 reject_inflation: float = 4.0, inflate_on_lidar: bool = True):
         if max_age <= 0 or max_pos_std <= 0 or heading_sigma <= 0:
             raise ValueError("max_age, max_pos_std and heading_sigma must be > 0")
+        if settings.motion_model == "ct" and cfg.ego_motion == "corotating":
+            raise ValueError("motion_model 'ct' needs SimConfig.ego_motion 'world' or 'none' "
+                             "(its turn rate is the opponent's own; 'corotating' turns the "
+                             "velocity with the ego)")
         if reject_inflation < 1:
             raise ValueError(f"reject_inflation must be >= 1, got {reject_inflation}")
         self.reject_inflation = reject_inflation
+        self.inflate_on_lidar = inflate_on_lidar
         self.heading_sigma = heading_sigma
         self.heading_min_speed = heading_min_speed
         self.s = settings
@@ -460,11 +474,12 @@ class OpponentEstimator:
         if odom is not None:
             self.odom = np.asarray(odom, float)
         if (bool(self.state.initialized) and not bool(info.accepted) and not bool(info.reinit)
-                and bool(np.any(ev.valid)) and self.reject_inflation > 1):
+                and bool(np.any(ev.valid)) and self.reject_inflation > 1
+                and (ev.sensor == U.CAMERA or self.inflate_on_lidar)):
             # a detection fell outside the gate: the opponent may be manoeuvring (the low
             # process noise fits steady driving only); widen the kinematic covariance so the
             # next detection can pull the track back (walls are kept out by the LiDAR
-            # ambiguity check and lidar_can_init=False)
+            # ambiguity check and lidar_can_init=False; inflate_on_lidar=False: camera only)
             P = np.array(self.state.P, float)
             P[:4, :4] *= self.reject_inflation
             self.state = self.state._replace(P=P)
@@ -621,7 +636,9 @@ class OpponentEstimator:
             self._yaw_rate += 0.3 * (float(np.clip(rate, -3.2, 3.2)) - self._yaw_rate)
         self._yaw, self._last = yaw, (float(t), yaw)
         cy, sy = math.cos(yaw), math.sin(yaw)
-        vb = np.array([cy * v_w[0] + sy * v_w[1], -sy * v_w[0] + cy * v_w[1], self._yaw_rate])
+        w = (float(x[U.OMEGA]) if self.s.motion_model == "ct" and self.cfg.ego_motion == "world"
+             else self._yaw_rate)  # the "ct" state carries the opponent's own yaw rate
+        vb = np.array([cy * v_w[0] + sy * v_w[1], -sy * v_w[0] + cy * v_w[1], w])
         return np.array([p_w[0], p_w[1], yaw]), vb, self.ok(t, P)
 
 
@@ -656,11 +673,15 @@ def estimated_opponent_states(times, scans, ego_poses, ego_vels=None, opp_poses=
 @dataclass
 class EpisodeResult:
     """Per-episode streams for scoring/plotting, all in the ego base frame [m]. ``out_*``:
-    10 Hz outputs (``out_x`` NaN before the first initialisation); ``lidar_*``: LiDAR updates
+    10 Hz outputs (``out_x`` NaN before the first initialisation; ``out_age`` [s] since the
+    last used measurement; ``out_ok`` the estimator's own trust flag, :meth:`~OpponentEstimator.ok`); ``lidar_*``: LiDAR updates
     the filter used (chosen candidate, base frame with the true mount); ``cam_*``: true camera
-    detections (YOLO / depth points with the calibrated offsets, and raw ``r (cos, sin)``)."""
+    detections (YOLO / depth points with the calibrated offsets, and raw ``r (cos, sin)``);
+    ``event_*``: the estimate right after each sensor event (once initialised)."""
 
     out_t: np.ndarray
+    out_age: np.ndarray
+    out_ok: np.ndarray
     out_x: np.ndarray
     out_gt: np.ndarray
     lidar_t: np.ndarray
@@ -675,6 +696,9 @@ class EpisodeResult:
     depth_p: np.ndarray
     depth_raw: np.ndarray
     depth_gt: np.ndarray
+    event_t: np.ndarray
+    event_x: np.ndarray
+    event_gt: np.ndarray
     counts: dict
     crashed: bool
 
@@ -693,10 +717,12 @@ def _noisy_odometry(ego, noise, dt, rng):
 
 
 def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
-                    settings: PoseSettings = SIM_SETTINGS, seed: int = 0) -> EpisodeResult:
-    """Sensor streams of one episode through the detectors and the filter (numpy, causal)."""
+                    settings: PoseSettings = SIM_SETTINGS, seed: int = 0,
+                    est_kw: dict | None = None) -> EpisodeResult:
+    """Sensor streams of one episode through the detectors and the filter (numpy, causal);
+    ``est_kw``: extra :class:`OpponentEstimator` options."""
     rng = np.random.default_rng(seed)
-    est = OpponentEstimator(settings, cfg, seed=int(rng.integers(2 ** 31)))
+    est = OpponentEstimator(settings, cfg, seed=int(rng.integers(2 ** 31)), **(est_kw or {}))
     T = len(ep.t)
     gt = relative_pose(ep.ego, ep.opp) if T else np.zeros((0, 3))
     odom = _noisy_odometry(ep.ego, cfg.odom_noise, cfg.control_dt, rng)
@@ -710,7 +736,7 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
     lm_true = (cfg.lidar_offset, 0.0, 0.0)
     cm = settings.camera_mount
     rec = {k: [] for k in ("ot", "ox", "og", "lt", "lp", "lg", "lr", "yt", "yp", "yr", "yg",
-                           "dt", "dp", "dr", "dg")}
+                           "dt", "dp", "dr", "dg", "et", "ex", "eg", "oa", "ok")}
     cnt = {"lidar_ambiguous": 0, "lidar_events": 0, "lidar_used": 0, "lidar_wrong": 0, "lidar_with_opponent": 0,
            "camera_events": 0, "camera_true": 0, "camera_fp": 0, "camera_used": 0}
     for k in range(T):
@@ -750,9 +776,16 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
                         (det.depth + settings.depth_offset) * u, cm))
                     rec["dr"].append(det.depth * u)
                     rec["dg"].append(gt[k, :2])
+        if (lt[k] or ct[k]) and est.initialized:
+            x, _ = est.predict(t, odom[k])  # the estimate right after this step's update(s)
+            rec["et"].append(t)
+            rec["ex"].append(x[:2])
+            rec["eg"].append(gt[k, :2])
         if ot[k]:
-            x, _ = est.predict(t, odom[k])
+            x, P = est.predict(t, odom[k])
+            rec["ok"].append(bool(est.ok(t, P)))
             rec["ot"].append(t)
+            rec["oa"].append(t - float(est.state.t_accept) if est.initialized else math.inf)
             rec["ox"].append(x[:2])
             rec["og"].append(gt[k, :2])
 
@@ -762,10 +795,12 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
         return np.array(rec[key], float).reshape(-1, w) if w else np.array(rec[key], float)
 
     return EpisodeResult(
-        out_t=arr("ot", 0), out_x=arr("ox"), out_gt=arr("og"), lidar_t=arr("lt", 0),
+        out_t=arr("ot", 0), out_age=arr("oa", 0),
+        out_ok=np.array(rec["ok"], bool), out_x=arr("ox"), out_gt=arr("og"), lidar_t=arr("lt", 0),
         lidar_p=arr("lp"), lidar_gt=arr("lg"), lidar_raw=arr("lr"), yolo_t=arr("yt", 0),
         yolo_p=arr("yp"), yolo_raw=arr("yr"), yolo_gt=arr("yg"), depth_t=arr("dt", 0),
-        depth_p=arr("dp"), depth_raw=arr("dr"), depth_gt=arr("dg"), counts=cnt,
+        depth_p=arr("dp"), depth_raw=arr("dr"), depth_gt=arr("dg"), event_t=arr("et", 0),
+        event_x=arr("ex"), event_gt=arr("eg"), counts=cnt,
         crashed=ep.crashed)
 
 
@@ -776,7 +811,8 @@ def _rmse(est, gt):
     return [float(v) for v in np.sqrt(np.mean(e ** 2, axis=0))]
 
 
-def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimConfig()) -> dict:
+def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimConfig(),
+              warmup_s: float = 1.0) -> dict:
     """Pooled scores over episodes.
 
     * ``rmse[sensor] = [x, y]`` [m], ego frame, each sensor on its own measurements: ``lidar``
@@ -784,21 +820,36 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
       LiDAR rows are the paper filter's updates); ``yolo`` every true camera detection and
       ``depth`` those with a valid depth reading, placed with the calibrated camera mount, YOLO
       bias and depth offset (``rmse_raw``: the log convention ``r (cos t, sin t)``, no offsets);
-      ``ukf`` every 10 Hz output from the track's first initialisation on (continuous estimate,
-      predicted between measurements).
-    * ``track_loss_rate``: share of those 10 Hz outputs more than ``loss_threshold`` (0.5 m)
-      from the true opponent centre; ``max_loss_s`` the longest such stretch [s].
+      ``ukf`` every 10 Hz output from ``warmup_s`` (1 s, as the real-log scoring skips its first
+      second) after the track's first initialisation on: the continuous estimate, predicted
+      between measurements. ``ukf_with_warmup``: the same including the warm-up.
+    * ``ukf_when_ok``: the 10 Hz RMSE over the scored outputs the estimator itself flags as
+      trustworthy (:meth:`OpponentEstimator.ok`: a recent update, position std <= 0.5 m), and
+      ``ok_share`` their share: what a consumer that honours the flag sees.
+    * ``paired[sensor]``: on that sensor's own samples after the warm-up, the sensor's RMSE
+      and the filter's right after that step's update (``{"sensor", "ukf", "n"}``): the
+      like-for-like comparison (the paper logged its filter at the measurement rows).
+    * ``track_loss_rate``: share of the scored 10 Hz outputs more than ``loss_threshold``
+      (0.5 m) from the true opponent centre; ``max_loss_s`` the longest such stretch [s].
     * ``wrong_cluster_share``: share of the used LiDAR updates whose chosen cluster centre lies
       more than 0.5 m from the true opponent centre (a wall or clutter, not the car).
     """
+    if warmup_s < 0:
+        raise ValueError(f"warmup_s must be >= 0, got {warmup_s}")
     cat = lambda a: np.concatenate([getattr(r, a) for r in results]) if results else np.zeros(0)  # noqa: E731
     cat2 = lambda a: np.concatenate([getattr(r, a).reshape(-1, 2) for r in results])  # noqa: E731
     ox, og = cat2("out_x"), cat2("out_gt")
     have = np.all(np.isfinite(ox), axis=1)
-    err = np.hypot(*(ox[have] - og[have]).T)
-    best = 0
+    t_init = []  # per episode: first initialised output time (inf if never)
     for r in results:
         h = np.all(np.isfinite(r.out_x), axis=1)
+        t_init.append(r.out_t[h][0] if h.any() else math.inf)
+    scored = have & np.concatenate([r.out_t >= ti + warmup_s for r, ti in zip(results, t_init)])
+    okv = np.concatenate([r.out_ok for r in results]) if results else np.zeros(0, bool)
+    err = np.hypot(*(ox[scored] - og[scored]).T)
+    best = 0
+    for r, ti in zip(results, t_init):
+        h = np.all(np.isfinite(r.out_x), axis=1) & (r.out_t >= ti + warmup_s)
         e = np.hypot(*(r.out_x[h] - r.out_gt[h]).T) > loss_threshold
         run = 0
         for v in e:
@@ -808,16 +859,32 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
     for r in results:
         for k, v in r.counts.items():
             counts[k] = counts.get(k, 0) + v
-    acq = [r.out_t[np.all(np.isfinite(r.out_x), axis=1)][0] for r in results
-           if np.any(np.all(np.isfinite(r.out_x), axis=1))]
+    paired = {}
+    for name, (tk, pk, gk) in {"lidar": ("lidar_t", "lidar_p", "lidar_gt"),
+                               "depth": ("depth_t", "depth_p", "depth_gt"),
+                               "yolo": ("yolo_t", "yolo_p", "yolo_gt")}.items():
+        sp, up, gp = [], [], []
+        for r, ti in zip(results, t_init):
+            at = {round(float(t), 6): j for j, t in enumerate(r.event_t)}
+            for t, p, g in zip(getattr(r, tk), getattr(r, pk), getattr(r, gk)):
+                j = at.get(round(float(t), 6))
+                if j is not None and t >= ti + warmup_s:
+                    sp.append(p)
+                    up.append(r.event_x[j])
+                    gp.append(g)
+        paired[name] = {"sensor": _rmse(sp, gp), "ukf": _rmse(up, gp), "n": len(sp)}
     out = {
         "rmse": {"lidar": _rmse(cat2("lidar_p"), cat2("lidar_gt")),
                  "depth": _rmse(cat2("depth_p"), cat2("depth_gt")),
                  "yolo": _rmse(cat2("yolo_p"), cat2("yolo_gt")),
-                 "ukf": _rmse(ox[have], og[have])},
+                 "ukf": _rmse(ox[scored], og[scored])},
+        "ukf_with_warmup": _rmse(ox[have], og[have]),
+        "ukf_when_ok": _rmse(ox[scored & okv], og[scored & okv]),
+        "ok_share": float(np.mean(okv[scored])) if scored.any() else 0.0,
         "rmse_raw": {"lidar": _rmse(cat2("lidar_raw"), cat2("lidar_gt")),
                      "depth": _rmse(cat2("depth_raw"), cat2("depth_gt")),
                      "yolo": _rmse(cat2("yolo_raw"), cat2("yolo_gt"))},
+        "paired": paired,
         "track_loss_rate": float(np.mean(err > loss_threshold)) if len(err) else 1.0,
         "max_loss_s": best / cfg.output_rate,
         "wrong_cluster_share": (counts.get("lidar_wrong", 0) / counts["lidar_used"]
@@ -825,30 +892,50 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
         "episodes": len(results),
         "crashed": int(sum(r.crashed for r in results)),
         "n": {"lidar": len(cat("lidar_t")), "depth": len(cat("depth_t")),
-              "yolo": len(cat("yolo_t")), "ukf": int(have.sum()),
+              "yolo": len(cat("yolo_t")), "ukf": int(scored.sum()),
+              "ukf_warmup": int((have & ~scored).sum()),
               "ukf_uninitialised": int((~have).sum())},
-        "acquisition_s": float(np.mean(acq)) if acq else math.nan,
+        "warmup_s": warmup_s,
+        "acquisition_s": (float(np.mean([t for t in t_init if math.isfinite(t)]))
+                          if any(math.isfinite(t) for t in t_init) else math.nan),
         "counts": counts,
     }
     return out
 
 
+def _process_job(job):
+    ep, cfg, settings, seed = job
+    return process_episode(ep, cfg, settings, seed=seed)
+
+
 def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = SimConfig(),
               settings: PoseSettings = SIM_SETTINGS, seed: int = 0, chunk: int = 25,
-              keep: int = 1) -> tuple:
+              keep: int = 1, warmup_s: float = 1.0, workers: int = 1) -> tuple:
     """Simulate ``episodes`` runs (JAX, in chunks of ``chunk``), run each through the
-    detectors and the filter, and score them (:func:`summarize`). Returns
-    ``(summary, kept)`` with the first ``keep`` :class:`EpisodeResult` for plotting."""
-    if episodes < 1 or chunk < 1:
-        raise ValueError(f"need episodes >= 1 and chunk >= 1, got {episodes}, {chunk}")
+    detectors and the filter (numpy; in ``workers`` processes), and score them
+    (:func:`summarize`). Returns ``(summary, kept)`` with the first ``keep``
+    :class:`EpisodeResult` for plotting. Results do not depend on ``workers``."""
+    if episodes < 1 or chunk < 1 or workers < 1:
+        raise ValueError(f"need episodes, chunk and workers >= 1, got {episodes}, {chunk}, "
+                         f"{workers}")
     results = []
-    for first in range(0, episodes, chunk):
-        n = min(chunk, episodes - first)
-        eps = simulate_episodes(n, track, cfg, seed, first)
-        for i, ep in enumerate(eps):
-            results.append(process_episode(ep, cfg, settings,
-                                           seed=(seed * 1_000_003 + first + i) % (2 ** 31)))
-    return summarize(results, cfg=cfg), results[:keep]
+    pool = None
+    if workers > 1:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(workers)
+    try:
+        for first in range(0, episodes, chunk):
+            n = min(chunk, episodes - first)
+            eps = simulate_episodes(n, track, cfg, seed, first)
+            jobs = [(ep, cfg, settings, (seed * 1_000_003 + first + i) % (2 ** 31))
+                    for i, ep in enumerate(eps)]
+            results.extend(pool.map(_process_job, jobs) if pool else map(_process_job, jobs))
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    return summarize(results, cfg=cfg, warmup_s=warmup_s), results[:keep]
 
 
 # --------------------------------------------------------------------------- calibration

@@ -9,10 +9,13 @@ on array values: branches are ``xp.where`` selections.
 Conventions
 -----------
 * State ``x = [px, py, vx, vy]``: opponent position [m] and velocity [m/s] in the ego ``base_link``
-  frame (x forward, y left), constant-velocity model (the paper's). With
-  ``settings.bias_states`` (the calibrated real-car default) two random-walk states
-  ``[b_yolo, b_depth]`` [m] are appended: slowly drifting camera range biases that the accurate
-  LiDAR keeps calibrated online. Angles in radians, wrapped to [-pi, pi).
+  frame (x forward, y left), constant-velocity model (the paper's, ``motion_model="cv"``).
+  ``motion_model="ct"`` (coordinated turn) appends the turn rate ``omega`` [rad/s]: the
+  velocity vector rotates at ``omega`` and the position follows the arc, which is how a car on
+  a curving track moves (use it with ego odometry, below, so that ``omega`` is the opponent's
+  own yaw rate). With ``settings.bias_states`` (the calibrated real-car default) two random-walk
+  states ``[b_yolo, b_depth]`` [m] follow the kinematic ones: slowly drifting camera range biases
+  that the accurate LiDAR keeps calibrated online. Angles in radians, wrapped to [-pi, pi).
 * Sigma points: scaled unscented transform (Wan & van der Merwe 2000; alpha, beta, kappa), order
   ``x, x + columns of chol((n+lambda) P), x - columns`` (identical to filterpy's
   ``MerweScaledSigmaPoints``, whose upper-triangular rows are our lower-triangular columns).
@@ -56,16 +59,20 @@ import numpy as np
 LIDAR = 0
 CAMERA = 1
 NZ = 3  # fixed measurement length (see module docstring)
-NX = 4  # kinematic state length; +2 camera range-bias states if settings.bias_states
+NX = 4  # position + velocity length; the turn rate (motion_model "ct") and the 2 camera
+#        range-bias states (settings.bias_states) follow, in that order
+OMEGA = 4  # index of the turn rate in a "ct" state
 
 __all__ = [
     "CAMERA",
     "LIDAR",
     "NX",
     "NZ",
+    "OMEGA",
     "StepInfo",
     "TrackState",
     "UpdateInfo",
+    "ct_transition",
     "cv_process_noise",
     "cv_transition",
     "ego_motion_compensate",
@@ -79,15 +86,18 @@ __all__ = [
     "init_from_measurement",
     "init_state",
     "jax_tracker_step",
+    "kin_dim",
     "mahalanobis2",
     "measurement_noise",
     "merwe_weights",
     "predict_measurement",
+    "process_noise",
     "sigma_points",
     "state_dim",
     "to_sensor_frame",
     "tracker_predict",
     "tracker_step",
+    "transition",
     "ukf_predict",
     "ukf_update",
     "unscented_transform",
@@ -279,9 +289,57 @@ def cv_process_noise(dt, q_acc, q_pos=0.0, xp=np, q_bias=0.0, n_bias=0):
     return xp.concatenate([top, bot], axis=0)
 
 
+def ct_transition(sig, dt, xp=np):
+    """Coordinated-turn motion of (..., 5+) states ``[px, py, vx, vy, omega, ...]`` over ``dt``
+    [s]: the velocity turns by ``omega dt`` and the position moves along that arc (exact for a
+    constant speed and turn rate; tends to :func:`cv_transition` as ``omega -> 0``). Later
+    components (bias states) are unchanged."""
+    w = sig[..., OMEGA]
+    u = w * dt
+    small = xp.abs(u) < 1e-4
+    us = xp.where(small, 1.0, u)
+    su = xp.where(small, 1.0 - u * u / 6.0, xp.sin(us) / us)            # sin(u) / u
+    cu = xp.where(small, u / 2.0 - u ** 3 / 24.0, (1.0 - xp.cos(us)) / us)  # (1 - cos u) / u
+    c, s = xp.cos(u), xp.sin(u)
+    vx, vy = sig[..., 2], sig[..., 3]
+    px = sig[..., 0] + dt * (su * vx - cu * vy)
+    py = sig[..., 1] + dt * (cu * vx + su * vy)
+    kin = xp.stack([px, py, c * vx - s * vy, s * vx + c * vy, w], axis=-1)
+    return xp.concatenate([kin, sig[..., OMEGA + 1:]], axis=-1)
+
+
+def transition(sig, dt, s, xp=np):
+    """Motion model of settings ``s`` (``s.motion_model``) applied to (..., n) states."""
+    if s.motion_model == "ct":
+        return ct_transition(sig, dt, xp)
+    return cv_transition(sig, dt, s.v_damping, xp)
+
+
+def process_noise(dt, s, xp=np):
+    """Process noise (n, n) of settings ``s`` over ``dt`` [s]: :func:`cv_process_noise` for
+    position/velocity, a turn-rate random walk ``q_omega`` [rad^2/s^3] for "ct", and the bias
+    random walks."""
+    Q = cv_process_noise(dt, s.q_acc, s.q_pos, xp)
+    extra = ([s.q_omega] if s.motion_model == "ct" else []) + [s.q_bias] * (2 if s.bias_states
+                                                                        else 0)
+    if not extra:
+        return Q
+    m = len(extra)
+    dt = xp.asarray(dt, dtype=float)
+    Qe = xp.asarray(np.diag(extra)) * dt
+    top = xp.concatenate([Q, xp.zeros((NX, m))], axis=1)
+    bot = xp.concatenate([xp.zeros((m, NX)), Qe], axis=1)
+    return xp.concatenate([top, bot], axis=0)
+
+
+def kin_dim(s) -> int:
+    """Kinematic state length for settings ``s``: 4 (``"cv"``) or 5 (``"ct"``, with omega)."""
+    return NX + (1 if s.motion_model == "ct" else 0)
+
+
 def state_dim(s) -> int:
-    """State length for settings ``s``: 4, or 6 with camera range-bias states."""
-    return NX + (2 if s.bias_states else 0)
+    """State length for settings ``s``: :func:`kin_dim` plus 2 with camera range-bias states."""
+    return kin_dim(s) + (2 if s.bias_states else 0)
 
 
 def ego_motion_compensate(x, P, ego, xp=np):
@@ -347,13 +405,15 @@ def h_depth(sig, mount=(0.0, 0.0, 0.0), range_offset=0.0, xp=np):
     return xp.stack([r - range_offset, b], axis=-1)
 
 
-def h_camera(sig, mount=(0.0, 0.0, 0.0), yolo_bias=0.0, depth_offset=0.0, xp=np):
+def h_camera(sig, mount=(0.0, 0.0, 0.0), yolo_bias=0.0, depth_offset=0.0, xp=np,
+             bias_at=NX):
     """Combined camera model ``(r_yolo, bearing, r_depth)`` (one frame shares one bearing).
-    With 6-element states, components 4 and 5 are online YOLO / depth range-bias states added
-    to the fixed calibration (``r_yolo = r + yolo_bias + b4``, ``r_depth = r - offset + b5``)."""
+    If the state is longer than ``bias_at`` (the kinematic length, :func:`kin_dim`), components
+    ``bias_at`` and ``bias_at + 1`` are online YOLO / depth range-bias states added to the fixed
+    calibration (``r_yolo = r + yolo_bias + b_y``, ``r_depth = r - offset + b_d``)."""
     r, b = _range_bearing(sig, mount, xp)
-    by = sig[..., 4] if sig.shape[-1] > 4 else 0.0
-    bd = sig[..., 5] if sig.shape[-1] > 5 else 0.0
+    by = sig[..., bias_at] if sig.shape[-1] > bias_at else 0.0
+    bd = sig[..., bias_at + 1] if sig.shape[-1] > bias_at + 1 else 0.0
     return xp.stack([r + yolo_bias + by, b, r - depth_offset + bd], axis=-1)
 
 
@@ -381,7 +441,8 @@ def gate_candidates(zp, S, Z, valid, threshold, angle_mask=None, mask=None, xp=n
 # --------------------------------------------------------------------------- tracker
 class TrackState(NamedTuple):
     """Tracker state (a pytree under JAX). ``t`` time of ``x`` [s]; ``t_accept`` time of the last
-    accepted update [s]; ``n_reject`` consecutive gated-out events; ``initialized`` flag."""
+    accepted update [s]; ``n_reject`` consecutive gated-out events; ``initialized`` flag;
+    ``n_cam_reject`` consecutive gated-out camera detections (the camera identifies the car)."""
 
     x: Any
     P: Any
@@ -389,6 +450,7 @@ class TrackState(NamedTuple):
     t_accept: Any
     n_reject: Any
     initialized: Any
+    n_cam_reject: Any = 0
 
 
 class StepInfo(NamedTuple):
@@ -405,16 +467,18 @@ class StepInfo(NamedTuple):
 
 
 def _p0(s, xp):
-    nb = state_dim(s) - NX
+    nb = state_dim(s) - kin_dim(s)
+    nw = kin_dim(s) - NX
     return xp.asarray(np.diag([s.p0_sigma ** 2] * 2 + [s.v0_sigma ** 2] * 2
-                              + [s.bias0_sigma ** 2] * nb))
+                              + [s.omega0_sigma ** 2] * nw + [s.bias0_sigma ** 2] * nb))
 
 
 def init_state(s, xp=np) -> TrackState:
     """An uninitialised track (the first measurement initialises it). ``s``: PoseSettings."""
     return TrackState(x=xp.zeros(state_dim(s), dtype=float), P=_p0(s, xp) + 0.0,
                       t=xp.zeros((), dtype=float), t_accept=xp.zeros((), dtype=float),
-                      n_reject=xp.zeros((), dtype=int), initialized=xp.zeros((), dtype=bool))
+                      n_reject=xp.zeros((), dtype=int), initialized=xp.zeros((), dtype=bool),
+                      n_cam_reject=xp.zeros((), dtype=int))
 
 
 def _prior(state: TrackState, t, s, ego, xp):
@@ -422,8 +486,7 @@ def _prior(state: TrackState, t, s, ego, xp):
     x, P = state.x, state.P
     if ego is not None:
         x, P = ego_motion_compensate(x, P, xp.asarray(ego, dtype=float), xp)
-    Q = cv_process_noise(dt, s.q_acc, s.q_pos, xp, s.q_bias, state_dim(s) - NX)
-    return ukf_predict(x, P, lambda c: cv_transition(c, dt, s.v_damping, xp), Q,
+    return ukf_predict(x, P, lambda c: transition(c, dt, s, xp), process_noise(dt, s, xp),
                        s.alpha, s.beta, s.kappa, xp)
 
 
@@ -437,7 +500,7 @@ def _hx(sig, sensor, s, xp):
     """Measurement model of ``sensor`` in the fixed NZ layout (selected, not branched)."""
     zl = h_lidar(sig, s.lidar_mount, xp)
     zl = xp.concatenate([zl, 0.0 * zl[..., :1]], axis=-1)
-    zc = h_camera(sig, s.camera_mount, s.yolo_bias, s.depth_offset, xp)
+    zc = h_camera(sig, s.camera_mount, s.yolo_bias, s.depth_offset, xp, kin_dim(s))
     return xp.where(sensor == LIDAR, zl, zc)
 
 
@@ -459,8 +522,9 @@ def _angle_mask(sensor, xp):
 
 
 def init_from_measurement(z, sensor, mask, s, xp=np):
-    """State (NX,) from one measurement: position from the LiDAR centre, or from the camera
-    bearing and range (depth + offset when measured, else YOLO - bias); velocity zero."""
+    """Position and velocity (NX,) from one measurement: position from the LiDAR centre, or from
+    the camera bearing and range (depth + offset when measured, else YOLO - bias); velocity
+    zero."""
     pl = from_sensor_frame(z[:2], s.lidar_mount, xp)
     r = xp.where(mask[2], z[2] + s.depth_offset, z[0] - s.yolo_bias)
     pc = from_sensor_frame(xp.stack([r * xp.cos(z[1]), r * xp.sin(z[1])]), s.camera_mount, xp)
@@ -485,15 +549,21 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
 
     Gating: the candidate with the smallest squared Mahalanobis distance ``d2`` is chosen.
     Camera components are first gated one by one (``d2_i <= s.component_gate``, 1 dof) and
-    inconsistent ones dropped (e.g. a YOLO range far off while depth agrees). The event is
-    accepted if the remaining ``d2`` is within the chi-square threshold for its degrees of
-    freedom (``s.lidar_gate`` for LiDAR, ``s.camera_gate[dof - 1]`` for the camera).
+    inconsistent ones dropped (e.g. a YOLO range far off while depth agrees); a camera frame
+    whose bearing, or both of whose ranges, disagree is rejected. The event is accepted if the remaining ``d2`` is
+    within the chi-square threshold for its degrees of freedom (``s.lidar_gate`` for LiDAR,
+    ``s.camera_gate[dof - 1]`` for the camera).
 
     Recovery: the track is (re-)initialised from the chosen candidate when it is not yet
     initialised, or when the event is rejected and the track is lost: ``s.max_rejections``
-    consecutive rejected detections, or no accepted update for ``s.lost_timeout`` s. LiDAR
-    may re-initialise only if ``s.lidar_can_init`` (the camera identifies the car; a LiDAR
-    cluster may be a wall or another object).
+    consecutive rejected detections, or no accepted update for ``s.lost_timeout`` s, or (for a
+    camera event) ``s.camera_max_rejections`` consecutive rejected camera detections -- the
+    camera identifies the car, so a track it keeps contradicting is following something else
+    even while LiDAR clusters still fit it. LiDAR may re-initialise only if
+    ``s.lidar_can_init`` (a LiDAR cluster may be a wall or another object). A camera frame also
+    re-initialises a track whose prior position std exceeds ``s.reinit_pos_std`` if it passes
+    the gate. With the "ct"
+    model the turn rate is kept within ``+-s.omega_max``.
 
     Returns ``(new_state, x, P, StepInfo)`` with ``(x, P)`` the estimate at ``t``.
     """
@@ -516,28 +586,42 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     dof = xp.sum(umask)
     _, d2, _ = gate_candidates(zp, S, z[None, :], valid[k][None], math.inf, am, umask, xp)
     thr = xp.where(is_lidar, s.lidar_gate, _gate_threshold(dof, s.camera_gate, xp))
-    ok = valid[k] & (dof > 0) & (d2 <= thr)
+    # a camera frame must agree in bearing and in one range (YOLO or depth) at least: a bearing
+    # (or a range) alone would let a track that drifted across (along) the line of sight live on
+    ok = valid[k] & (dof > 0) & (d2 <= thr) & (is_lidar | (umask[1] & (umask[0] | umask[2])))
     xu, Pu, _ = ukf_update(xpr, Ppr, z, hx, R, s.alpha, s.beta, s.kappa, am, umask, xp)
-    lost = (state.n_reject >= s.max_rejections) | ((t - state.t_accept) > s.lost_timeout)
+    lost = ((state.n_reject >= s.max_rejections) | ((t - state.t_accept) > s.lost_timeout)
+            | (~is_lidar & (state.n_cam_reject >= s.camera_max_rejections)))
     can_init = xp.where(is_lidar, s.lidar_can_init, True)
-    reinit = valid[k] & can_init & ((~state.initialized) | (lost & ~ok))
+    # a camera frame that fits a track grown this vague (after a long blind spell) re-starts it:
+    # one frame then says more than the prior, and the sigma-point update of a bearing across a
+    # wide position spread is poor (it let such tracks wander off)
+    vague = ~is_lidar & (xp.maximum(Ppr[0, 0], Ppr[1, 1]) > s.reinit_pos_std ** 2)
+    reinit = valid[k] & can_init & ((~state.initialized) | (lost & ~ok) | (vague & ok))
     accept = ok & state.initialized & ~reinit
     # re-initialisation resets the kinematic part; bias states (sensor properties) are kept
-    n = xpr.shape[-1]
-    x0 = xp.concatenate([init_from_measurement(z, sensor, mask, s, xp)[:NX], xpr[NX:]])
+    n, nk = xpr.shape[-1], kin_dim(s)
+    x0 = xp.concatenate([init_from_measurement(z, sensor, mask, s, xp)[:NX],
+                         xp.zeros(nk - NX), xpr[nk:]])  # turn rate 0
     idx = xp.arange(n)
-    bias_block = (idx[:, None] >= NX) & (idx[None, :] >= NX)
+    bias_block = (idx[:, None] >= nk) & (idx[None, :] >= nk)
     P0 = xp.where(bias_block, Ppr, _p0(s, xp))
     x_new = xp.where(reinit, x0, xp.where(accept, xu, xpr))
     P_new = xp.where(reinit, P0, xp.where(accept, Pu, Ppr))
     P_new = 0.5 * (P_new + P_new.T)  # keep P symmetric over long runs
+    if nk > NX:  # physical bound on the turn rate (a diverging omega never comes back)
+        x_new = xp.concatenate([x_new[:OMEGA], xp.clip(x_new[OMEGA:OMEGA + 1], -s.omega_max,
+                                                       s.omega_max), x_new[OMEGA + 1:]])
     used = accept | reinit
     rejected = state.initialized & valid[k] & ~used
+    cam_rej = xp.where(is_lidar, state.n_cam_reject,
+                       xp.where(used, 0, state.n_cam_reject + xp.where(rejected, 1, 0)))
     new = TrackState(
         x=x_new, P=P_new, t=xp.where(state.initialized | reinit, t, state.t),
         t_accept=xp.where(used, t, state.t_accept),
         n_reject=xp.where(used, 0, state.n_reject + xp.where(rejected, 1, 0)),
-        initialized=state.initialized | reinit)
+        initialized=state.initialized | reinit,
+        n_cam_reject=xp.where(reinit, 0, cam_rej))
     info = StepInfo(accepted=accept, reinit=reinit, index=k, d2=d2, zp=zp,
                     depth_used=(~is_lidar) & accept & umask[2])
     return new, x_new, P_new, info
