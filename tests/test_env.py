@@ -220,8 +220,9 @@ def test_batch_two_tracks_and_vmap_params(tmp_path):
     v2 = VecEnv(env, 2, params_axes=axes)
     pb = params.replace(speed_max=jnp.array([1.0, 3.0]))
     obs, st = jax.jit(v2.reset)(jax.random.PRNGKey(0), pb)
+    step2 = jax.jit(v2.step)  # once: a fresh jit wrapper per call compiles again
     for i in range(10):
-        obs, st, _r, d, info = jax.jit(v2.step)(jax.random.PRNGKey(i), st, jnp.ones((2, 2, 2)), pb)
+        obs, st, _r, d, info = step2(jax.random.PRNGKey(i), st, jnp.ones((2, 2, 2)), pb)
     v = np.asarray(st.cars.x[:, 0, 3])
     assert v[0] < 1.2 and v[1] > 2.0
 
