@@ -414,7 +414,7 @@ class OpponentEstimator:
     def __init__(self, settings: PoseSettings = SIM_SETTINGS, cfg: SimConfig = SimConfig(),
                  seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.5,
                  heading_sigma: float = 0.05, heading_min_speed: float = 0.5,
-                 reject_inflation: float = 4.0, inflate_on_lidar: bool = True):
+                 reject_inflation: float = 4.0):
         if max_age <= 0 or max_pos_std <= 0 or heading_sigma <= 0:
             raise ValueError("max_age, max_pos_std and heading_sigma must be > 0")
         if settings.motion_model == "ct" and cfg.ego_motion == "corotating":
@@ -424,7 +424,6 @@ class OpponentEstimator:
         if reject_inflation < 1:
             raise ValueError(f"reject_inflation must be >= 1, got {reject_inflation}")
         self.reject_inflation = reject_inflation
-        self.inflate_on_lidar = inflate_on_lidar
         self.heading_sigma = heading_sigma
         self.heading_min_speed = heading_min_speed
         self.s = settings
@@ -474,12 +473,12 @@ class OpponentEstimator:
         if odom is not None:
             self.odom = np.asarray(odom, float)
         if (bool(self.state.initialized) and not bool(info.accepted) and not bool(info.reinit)
-                and bool(np.any(ev.valid)) and self.reject_inflation > 1
-                and (ev.sensor == U.CAMERA or self.inflate_on_lidar)):
+                and bool(np.any(ev.valid)) and self.reject_inflation > 1):
             # a detection fell outside the gate: the opponent may be manoeuvring (the low
             # process noise fits steady driving only); widen the kinematic covariance so the
             # next detection can pull the track back (walls are kept out by the LiDAR
-            # ambiguity check and lidar_can_init=False; inflate_on_lidar=False: camera only)
+            # ambiguity check and lidar_can_init=False; inflating on camera rejections only
+            # was tried: more tracks wandered off on the default track's hairpins)
             P = np.array(self.state.P, float)
             P[:4, :4] *= self.reject_inflation
             self.state = self.state._replace(P=P)
@@ -674,9 +673,10 @@ def estimated_opponent_states(times, scans, ego_poses, ego_vels=None, opp_poses=
 class EpisodeResult:
     """Per-episode streams for scoring/plotting, all in the ego base frame [m]. ``out_*``:
     10 Hz outputs (``out_x`` NaN before the first initialisation; ``out_age`` [s] since the
-    last used measurement; ``out_ok`` the estimator's own trust flag, :meth:`~OpponentEstimator.ok`); ``lidar_*``: LiDAR updates
-    the filter used (chosen candidate, base frame with the true mount); ``cam_*``: true camera
-    detections (YOLO / depth points with the calibrated offsets, and raw ``r (cos, sin)``);
+    last used measurement; ``out_ok`` the estimator's own trust flag,
+    :meth:`OpponentEstimator.ok`); ``lidar_*``: LiDAR updates the filter used (chosen
+    candidate, base frame with the true mount); ``cam_*``: true camera detections (YOLO /
+    depth points with the calibrated offsets, and raw ``r (cos, sin)``);
     ``event_*``: the estimate right after each sensor event (once initialised)."""
 
     out_t: np.ndarray

@@ -267,26 +267,20 @@ def cv_transition(sig, dt, v_damping=0.0, xp=np):
     return xp.concatenate([kin, sig[..., 4:]], axis=-1)  # bias states (if any) unchanged
 
 
-def cv_process_noise(dt, q_acc, q_pos=0.0, xp=np, q_bias=0.0, n_bias=0):
-    """Process noise (4 + n_bias, 4 + n_bias) over ``dt`` [s]: continuous white-noise
+def cv_process_noise(dt, q_acc, q_pos=0.0, xp=np):
+    """Position/velocity process noise (4, 4) over ``dt`` [s]: continuous white-noise
     acceleration of spectral density ``q_acc`` [m^2/s^3] per axis plus a position random walk
-    ``q_pos`` [m^2/s] (which absorbs uncompensated ego motion); bias states random-walk with
-    ``q_bias`` [m^2/s]."""
+    ``q_pos`` [m^2/s] (which absorbs uncompensated ego motion). :func:`process_noise` adds the
+    other states' random walks."""
     dt = xp.asarray(dt, dtype=float)
     q11 = q_acc * dt ** 3 / 3.0 + q_pos * dt
     q12 = q_acc * dt ** 2 / 2.0
     q22 = q_acc * dt
     z = 0.0 * dt
-    Qk = xp.stack([
+    return xp.stack([
         xp.stack([q11, z, q12, z]), xp.stack([z, q11, z, q12]),
         xp.stack([q12, z, q22, z]), xp.stack([z, q12, z, q22]),
     ])
-    if n_bias == 0:
-        return Qk
-    Qb = (q_bias * dt) * xp.eye(n_bias)
-    top = xp.concatenate([Qk, xp.zeros((4, n_bias))], axis=1)
-    bot = xp.concatenate([xp.zeros((n_bias, 4)), Qb], axis=1)
-    return xp.concatenate([top, bot], axis=0)
 
 
 def ct_transition(sig, dt, xp=np):
@@ -317,8 +311,8 @@ def transition(sig, dt, s, xp=np):
 
 def process_noise(dt, s, xp=np):
     """Process noise (n, n) of settings ``s`` over ``dt`` [s]: :func:`cv_process_noise` for
-    position/velocity, a turn-rate random walk ``q_omega`` [rad^2/s^3] for "ct", and the bias
-    random walks."""
+    position/velocity, then random walks for the turn rate (``q_omega`` [rad^2/s^3], "ct") and
+    the camera range biases (``q_bias`` [m^2/s])."""
     Q = cv_process_noise(dt, s.q_acc, s.q_pos, xp)
     extra = ([s.q_omega] if s.motion_model == "ct" else []) + [s.q_bias] * (2 if s.bias_states
                                                                         else 0)
