@@ -2,10 +2,13 @@
 
 Each timed call is one jitted lax.scan of `repeats` VecEnv steps with random actions drawn in
 the scan; compile time is measured apart. The last line printed is one JSON object
-{"device": str, "results": [{"mode": "obs" | "full", "num_envs", "env_steps_per_s",
-"compile_s"}, ...]}.
+{"device": str, "results": [{"mode", "num_envs", "env_steps_per_s", "compile_s"}, ...]}.
+Modes: "obs" (the 108 observed beams), "full" (all 1080), both with the default converged
+LiDAR marching, and the baseline "obs_plain16" (16 plain steps per beam, the obs mode's budget
+before it marched to convergence: faster, but reads long grazing beams short).
 
     python scripts/bench_env.py --json [--track default] [--sizes 1,64,1024,4096]
+        [--modes obs,full,obs_plain16]
 """
 
 from __future__ import annotations
@@ -21,9 +24,14 @@ from jaxrace.track import load_trackset
 from jaxrace.wrappers import VecEnv
 
 
+BASELINES = {"obs_plain16": ("obs", {"lidar_iterations": 16, "lidar_refine_iterations": 0})}
+
+
 def bench(mode: str, n: int, ts, min_time: float, iterations: int | None):
-    kw = {} if iterations is None else {"lidar_iterations": iterations}
-    env = RaceEnv(EnvConfig(scan_mode=mode, **kw))
+    scan_mode, kw = BASELINES.get(mode, (mode, {}))
+    if iterations is not None:
+        kw = {**kw, "lidar_iterations": iterations}
+    env = RaceEnv(EnvConfig(scan_mode=scan_mode, **kw))
     venv = VecEnv(env, n)
     params = env.default_params(ts)
     repeats = max(4, min(200, 8192 // n))
@@ -59,7 +67,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--track", default="default")
     ap.add_argument("--sizes", default="1,64,1024,4096")
-    ap.add_argument("--modes", default="obs,full")
+    ap.add_argument("--modes", default="obs,full,obs_plain16")
     ap.add_argument("--min-time", type=float, default=3.0)
     ap.add_argument("--iterations", type=int, default=None, help="LiDAR marching budget")
     ap.add_argument("--json", action="store_true", help="print only the JSON line")
