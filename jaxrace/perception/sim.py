@@ -178,10 +178,10 @@ class SimConfig:
 # Motion model: coordinated turn ("ct") in the odometry-compensated frame (SimConfig.ego_motion
 # "world"): the opponent's own speed and turn rate are nearly constant between detections,
 # while the ego-frame picture (the ego accelerating and turning) is known from odometry. q_acc
-# and q_omega chosen on calibration episodes (seed 1000, 20 runs on the shared Spielberg map
-# and 20 on tracks/default, disjoint from the study's seed-0 runs) from a grid q_acc
-# 0.0003-0.1, q_omega 0.01-2 (10 Hz RMSE, Spielberg, x / y: q_acc 0.1 cv "corotating" (the
-# previous default) 0.064 / 0.055; ct 0.01 / 0.5 0.055 / 0.048; ct 0.001 / 0.03 0.034 / 0.038).
+# and q_omega from a grid q_acc 0.0003-0.1, q_omega 0.01-2, first on Spielberg seed-0 runs
+# 0-19 (inside the study's 100), then checked on calibration runs (seed 1000, 20 on Spielberg
+# and 20 on tracks/default); 10 Hz RMSE on the Spielberg calibration runs, x / y: q_acc 0.1 cv
+# "corotating" (the previous default) 0.064 / 0.055; ct 0.001 / 0.03 0.034 / 0.038.
 # bias_states off (no drifting biases in the simulation), v0_sigma (the opponent's speed
 # differs from the ego's by up to ~1 m/s), lidar_can_init off (only the camera, which
 # identifies the car, may start a track: a LiDAR cluster may be a wall).
