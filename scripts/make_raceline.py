@@ -30,24 +30,24 @@ from jaxrace.raceline import VehicleLimits
 _D = VehicleLimits()
 
 
-def sibling_map(csv_path: Path) -> Path | None:
-    """X_centerline.csv -> X_map.yaml (or X.yaml) next to it, if present."""
-    stem = csv_path.stem
-    base = stem.removesuffix("_centerline")
-    for cand in (csv_path.parent / f"{base}_map.yaml", csv_path.parent / f"{base}.yaml"):
+def _sibling(path: Path, own_suffix: str, other: str, other_ext: str) -> Path | None:
+    """``X{own_suffix}.ext`` -> ``X{other}{other_ext}`` (or ``X{other_ext}``) next to it, if
+    present."""
+    base = path.stem.removesuffix(own_suffix)
+    for cand in (path.parent / f"{base}{other}{other_ext}", path.parent / f"{base}{other_ext}"):
         if cand.is_file():
             return cand
     return None
+
+
+def sibling_map(csv_path: Path) -> Path | None:
+    """X_centerline.csv -> X_map.yaml (or X.yaml) next to it, if present."""
+    return _sibling(csv_path, "_centerline", "_map", ".yaml")
 
 
 def sibling_centerline(yaml_path: Path) -> Path | None:
     """X_map.yaml -> X_centerline.csv (or X.csv) next to it, if present."""
-    stem = yaml_path.stem
-    base = stem.removesuffix("_map")
-    for cand in (yaml_path.parent / f"{base}_centerline.csv", yaml_path.parent / f"{base}.csv"):
-        if cand.is_file():
-            return cand
-    return None
+    return _sibling(yaml_path, "_map", "_centerline", ".csv")
 
 
 def main(argv=None) -> int:
