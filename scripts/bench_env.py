@@ -19,10 +19,9 @@ import time
 
 import jax
 
-from jaxrace.env import EnvConfig, RaceEnv
-from jaxrace.track import load_trackset
-from jaxrace.wrappers import VecEnv
-
+from jaxrace.env.core import EnvConfig, RaceEnv
+from jaxrace.env.wrappers import VecEnv
+from jaxrace.tracks.registry import load_trackset
 
 BASELINES = {"obs_plain16": ("obs", {"lidar_iterations": 16, "lidar_refine_iterations": 0})}
 

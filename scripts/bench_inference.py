@@ -32,14 +32,11 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from jaxrace import obs_layout as OL
-from jaxrace.inference import ObservationBuilder, Policy
+from jaxrace.car.runtime import ObservationBuilder, Policy
+from jaxrace.observation import layout as OL
 
 
 def body_vel(x: np.ndarray) -> np.ndarray:
@@ -52,10 +49,10 @@ def simulate(policy: Policy, track: str, envs: int, steps: int, seed: int) -> di
     import jax
     import jax.numpy as jnp
 
-    from jaxrace import drivers
-    from jaxrace.env import EnvConfig, RaceEnv
-    from jaxrace.track import load_trackset
-    from jaxrace.wrappers import VecEnv
+    from jaxrace.env import drivers
+    from jaxrace.env.core import EnvConfig, RaceEnv
+    from jaxrace.env.wrappers import VecEnv
+    from jaxrace.tracks.registry import load_trackset
 
     ts, _ = load_trackset([track])
     env_meta = policy.meta.get("env", {})
@@ -147,7 +144,7 @@ def main(argv=None) -> int:
     err_obs_raw = float(diff_raw.max())
 
     # ---------------------------------------------------------------- parity: actions
-    from jaxrace.export import flax_params_from_policy, jax_reference_policy
+    from jaxrace.train.export import flax_params_from_policy, jax_reference_policy
 
     ref = jax_reference_policy(flax_params_from_policy(pol), pol.obs_mean, pol.obs_var,
                                pol.meta["config"])

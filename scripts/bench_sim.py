@@ -19,9 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace import dynamics, lidar
-from jaxrace.params import VehicleParams
-from jaxrace.track import load_trackset
+from jaxrace.sim import dynamics, lidar
+from jaxrace.sim.params import VehicleParams
+from jaxrace.tracks.registry import load_trackset
 
 
 def free_poses(td, n: int, rng: np.random.Generator) -> np.ndarray:

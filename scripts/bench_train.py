@@ -20,9 +20,9 @@ import time
 import jax
 import numpy as np
 
-from jaxrace.config import Config
-from jaxrace.ppo import PPO
-from jaxrace.track import load_trackset
+from jaxrace.tracks.registry import load_trackset
+from jaxrace.train.config import Config
+from jaxrace.train.ppo import PPO
 
 
 def _time(fn, *args, min_time=1.0):
@@ -89,7 +89,7 @@ def main():
                     help="further Config overrides")
     ap.add_argument("--json", action="store_true", help="print only the JSON line")
     args = ap.parse_args()
-    from jaxrace.config import parse_overrides
+    from jaxrace.train.config import parse_overrides
 
     tracks, _ = load_trackset(args.track)
     results = []

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 # name -> (make_track.py arguments, generate_track keyword arguments, description)
 TRACKS = {
@@ -35,8 +34,8 @@ TRACKS = {
 
 
 def _readme(rows: list[dict]) -> str:
-    from jaxrace.raceline import RACETRACKS_LIMITS as L
-    from jaxrace.trackgen import turning_radius
+    from jaxrace.tracks.generator import turning_radius
+    from jaxrace.tracks.raceline import RACETRACKS_LIMITS as L
 
     lines = [
         "# Shipped tracks",
@@ -68,10 +67,10 @@ def _readme(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    from jaxrace.trackgen import generate_track, write_track_files
+    from jaxrace.tracks.generator import generate_track, write_track_files
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=REPO / "tracks")
+    ap.add_argument("--out", type=Path, default=REPO / "jaxrace" / "tracks" / "data")
     ap.add_argument("--only", nargs="*", default=None)
     args = ap.parse_args(argv)
     rows = []

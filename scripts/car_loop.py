@@ -24,13 +24,10 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from jaxrace.inference import Driver, ObservationBuilder, Policy
+from jaxrace.car.runtime import Driver, ObservationBuilder, Policy
 
 
 def body_vel(x: np.ndarray) -> np.ndarray:
@@ -40,7 +37,7 @@ def body_vel(x: np.ndarray) -> np.ndarray:
 
 def slot_name(i) -> str:
     """The obs_layout slot holding observation index i."""
-    from jaxrace import obs_layout as OL
+    from jaxrace.observation import layout as OL
 
     for name, (lo, hi) in OL.SLOTS.items():
         if i is not None and lo <= i < hi:
@@ -63,10 +60,10 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from jaxrace import drivers
-    from jaxrace.env import EnvConfig, RaceEnv
-    from jaxrace.export import flax_params_from_policy, jax_reference_policy
-    from jaxrace.track import load_trackset
+    from jaxrace.env import drivers
+    from jaxrace.env.core import EnvConfig, RaceEnv
+    from jaxrace.tracks.registry import load_trackset
+    from jaxrace.train.export import flax_params_from_policy, jax_reference_policy
 
     pol = Policy.load(args.policy)
     track = args.track or pol.track

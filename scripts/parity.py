@@ -37,8 +37,8 @@ def cmd_dynamics(args) -> dict:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
-    from jaxrace import dynamics
-    from jaxrace.params import VehicleParams
+    from jaxrace.sim import dynamics
+    from jaxrace.sim.params import VehicleParams
 
     d = _load(args.fixture, ("params_json", "dt", "steer_delay_steps", "init_poses", "actions"))
     p = VehicleParams.from_dict(json.loads(str(d["params_json"]))).validate()
@@ -79,9 +79,9 @@ def cmd_scan(args) -> dict:
     if not map_yaml.is_file():
         _fail(f"map yaml not found: {map_yaml} (map_yaml is relative to --root {root})")
     try:
-        from jaxrace.lidar import scan_poses
+        from jaxrace.sim.lidar import scan_poses
     except ImportError as e:
-        _fail(f"cannot import jaxrace.lidar.scan_poses: {e}")
+        _fail(f"cannot import jaxrace.sim.lidar.scan_poses: {e}")
 
     ranges = np.asarray(scan_poses(str(map_yaml), np.asarray(d["poses"]),
                                    np.asarray(d["opp_poses"]), int(d["num_beams"]),

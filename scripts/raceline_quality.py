@@ -23,21 +23,20 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 TRACKS = ["Catalunya", "IMS", "Melbourne", "Monza", "Oschersleben", "Silverstone", "Spielberg"]
 
 
 def main(argv=None) -> int:
-    from jaxrace.maps import load_map
-    from jaxrace.raceline import (
+    from jaxrace.tracks.formats import read_centerline_csv, read_raceline_csv
+    from jaxrace.tracks.maps import load_map
+    from jaxrace.tracks.raceline import (
         CAR_WIDTH,
         lap_time,
         min_curvature_raceline,
         velocity_profile,
         wall_clearance,
     )
-    from jaxrace.trackio import read_centerline_csv, read_raceline_csv
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shared", type=Path, default=Path(os.environ.get("JAXRACE_SHARED", REPO.parent / "shared")))

@@ -12,16 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxrace import obs_layout as OL
-from jaxrace.inference import (
+from jaxrace.car.runtime import (
     FAST_NP,
     Driver,
     ObservationBuilder,
     Policy,
-    resample_closed_np,
     scan_angles_ok,
 )
-from jaxrace.observation import build_observation, project
+from jaxrace.observation import layout as OL
+from jaxrace.observation.builder import build_observation, project
 
 REPO = Path(__file__).resolve().parents[1]
 ANGLE_MIN = -OL.FOV / 2
@@ -34,8 +33,8 @@ def _inputs(hidden=(256, 256), activation="relu", action_dist="gaussian", seed=0
     import jax
     import jax.numpy as jnp
 
-    from jaxrace.config import Config
-    from jaxrace.networks import ActorCritic
+    from jaxrace.train.config import Config
+    from jaxrace.train.networks import ActorCritic
 
     cfg = Config.preset("test", hidden=tuple(hidden), activation=activation,
                         action_dist=action_dist)
@@ -51,14 +50,14 @@ def _inputs(hidden=(256, 256), activation="relu", action_dist="gaussian", seed=0
 
 @pytest.fixture(scope="module")
 def ring(ring_yaml):
-    from jaxrace.track import load_trackset
+    from jaxrace.tracks.registry import load_trackset
 
     return load_trackset(ring_yaml)
 
 
 @pytest.fixture(scope="module")
 def policy_setup(ring, tmp_path_factory):
-    from jaxrace.export import export_arrays, jax_reference_policy, save_policy
+    from jaxrace.train.export import export_arrays, jax_reference_policy, save_policy
 
     ts, data = ring
     params, mean, var, cfg = _inputs()
@@ -76,8 +75,8 @@ def rollout(ring):
     import jax
     import jax.numpy as jnp
 
-    from jaxrace import drivers
-    from jaxrace.env import EnvConfig, RaceEnv
+    from jaxrace.env import drivers
+    from jaxrace.env.core import EnvConfig, RaceEnv
 
     ts, _ = ring
     env = RaceEnv(EnvConfig(scan_mode="full"))
@@ -116,7 +115,7 @@ def test_loads_and_acts_without_jax(policy_setup, ring_yaml, tmp_path):
         for m in ("jax", "jaxlib", "flax", "optax", "scipy"):
             sys.modules[m] = None  # any import of these now fails
         import numpy as np
-        from jaxrace.inference import Driver, ObservationBuilder, Policy
+        from jaxrace.car.runtime import Driver, ObservationBuilder, Policy
         p = Policy.load({str(path)!r})
         scan = np.full(1080, 4.0); scan[::7] = np.inf; scan[3] = np.nan; scan[5] = 0.0
         for b in (None, ObservationBuilder.from_raceline_csv({str(csv)!r})):
@@ -244,7 +243,7 @@ def test_windowed_projection_and_fallback(ring):
     b = ObservationBuilder(line, length)
     rng = np.random.default_rng(4)
     th = np.linspace(0.0, 4 * np.pi, 400)
-    for k, a in enumerate(th):
+    for _k, a in enumerate(th):
         r = 6.0 + rng.uniform(-1.0, 1.0)
         x, y = np.float32(r * np.cos(a)), np.float32(r * np.sin(a))
         c = b._idx[0]
@@ -312,19 +311,19 @@ def test_no_opponent_zeroes_its_slots(ring):
 
 
 def test_raceline_csv_resampling_matches_track(ring, ring_yaml):
-    from jaxrace.track import resample_closed
-    from jaxrace.trackio import read_raceline_csv
+    from jaxrace.tracks.formats import read_raceline_csv
+    from jaxrace.tracks.registry import resample_closed
 
     ts, data = ring
     race = read_raceline_csv(ring_yaml.parent / "ring_raceline.csv")
-    pts, length = resample_closed_np(race[:, 1:3], 1024)
+    pts, length = resample_closed(race[:, 1:3], 1024)
     ref, ref_len, _ = resample_closed(race[:, 1:3], 1024)
     assert length == pytest.approx(ref_len, abs=1e-9)
     assert np.abs(pts - ref).max() < 1e-9
     # a non-circular loop too
     th = np.linspace(0, 2 * np.pi, 57, endpoint=False)
     xy = np.stack([10 * np.cos(th) + np.cos(3 * th), 4 * np.sin(th)], 1)
-    a, la = resample_closed_np(xy, 300)
+    a, la = resample_closed(xy, 300)
     b, lb, _ = resample_closed(xy, 300)
     assert la == pytest.approx(lb, abs=1e-9) and np.abs(a - b).max() < 1e-9
     bld = ObservationBuilder.from_raceline_csv(ring_yaml.parent / "ring_raceline.csv")

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from jaxrace.centerline import CenterlineError, _signed_area, extract_centerline, loop_length
-from jaxrace.maps import OccupancyMap, load_map
-from jaxrace.trackgen import rasterise_track
-from jaxrace.trackio import read_centerline_csv
+from jaxrace.tracks.centerline import CenterlineError, _signed_area, extract_centerline, loop_length
+from jaxrace.tracks.formats import read_centerline_csv
+from jaxrace.tracks.generator import rasterise_track
+from jaxrace.tracks.maps import OccupancyMap, load_map
 
 RES = 0.05
 

@@ -6,9 +6,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace.collision import boxes_overlap, footprint_points, pairwise_collisions, wall_collision
-from jaxrace.maps import OccupancyMap, distance_field
-from jaxrace.track import TrackData, stack_tracks
+from jaxrace.sim.collision import (
+    boxes_overlap,
+    footprint_points,
+    pairwise_collisions,
+    wall_collision,
+)
+from jaxrace.tracks.maps import OccupancyMap, distance_field
+from jaxrace.tracks.registry import TrackData, stack_tracks
 
 
 def _room(size=10.0, res=0.05):

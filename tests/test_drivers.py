@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from jaxrace import drivers
-from jaxrace import obs_layout as OL
-from jaxrace.env import EnvConfig, RaceEnv
-from jaxrace.track import load_trackset
+from jaxrace.env import drivers
+from jaxrace.env.core import EnvConfig, RaceEnv
+from jaxrace.observation import layout as OL
+from jaxrace.tracks.registry import load_trackset
 
 
 def _track():

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from jaxrace import dynamics as D
 from jaxrace.geometry import rotation, to_local, to_world, wrap_angle, wrap_angle_2pi
-from jaxrace.params import VehicleParams
+from jaxrace.sim import dynamics as D
+from jaxrace.sim.params import VehicleParams
 
 P = VehicleParams()
 DT = 0.01

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import make_ring_track
 
-from jaxrace import obs_layout as OL
-from jaxrace.env import REWARD_TERMS, EnvConfig, RaceEnv
-from jaxrace.track import load_trackset
-from jaxrace.wrappers import VecEnv, episode_stats
+from jaxrace.env.core import REWARD_TERMS, EnvConfig, RaceEnv
+from jaxrace.env.wrappers import VecEnv, episode_stats
+from jaxrace.observation import layout as OL
+from jaxrace.tracks.registry import load_trackset
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +36,7 @@ def _place(env, state, params, race_pos, lat=(0.0, 0.0), speed=0.0):
     length = ts.length[0]
     race_pos = jnp.asarray(race_pos, jnp.float32)
     s = race_pos % length
-    from jaxrace.observation import line_heading_at, line_points_at, project
+    from jaxrace.observation.builder import line_heading_at, line_points_at, project
 
     xy = line_points_at(jnp, ts.line_xy[0], length, s)
     psi = line_heading_at(jnp, ts.line_xy[0], length, s)
@@ -77,7 +77,7 @@ def test_determinism(env, jitted, ring):
         key = jax.random.PRNGKey(seed)
         obs, st = reset(key, params)
         out = []
-        for i in range(5):
+        for _i in range(5):
             key, k = jax.random.split(key)
             obs, st, _r, _d, _info = step(k, st, jnp.array([[0.1, 0.5], [-0.1, 0.2]]), params)
             out.append(obs)
@@ -168,7 +168,7 @@ def test_car_car_collision_and_overtake_count(env, ring):
     st0, st1 = np.arctan(0.3302 / 5.4) / 0.34, np.arctan(0.3302 / 6.5) / 0.34
     act = jnp.array([[st0, -1.0], [st1, 1.0]])
     key = jax.random.PRNGKey(2)
-    for i in range(30):
+    for _i in range(30):
         key, k = jax.random.split(key)
         _, s, _, d, info = step(k, s, act, params)
         assert not bool(d)
@@ -230,7 +230,7 @@ def test_batch_two_tracks_and_vmap_params(tmp_path):
 def test_randomization_and_full_scan(ring):
     ts, _ = ring
     env = RaceEnv(EnvConfig(scan_mode="full", lidar_iterations=16, sensor_noise=True))
-    from jaxrace.env import Randomization
+    from jaxrace.env.core import Randomization
 
     params = env.default_params(ts, randomization=Randomization(
         mu_scale=(0.5, 0.6), mass_scale=(1.2, 1.3), extra_delay_max=3, lidar_dropout=(0.5, 0.5)))

@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-from jaxrace import evaluation as E
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from jaxrace.eval import evaluate as E
 
 
 def test_parse_opponent_and_driver_errors():
@@ -47,7 +43,7 @@ def test_summarize_ranges():
 
 
 def test_script_baselines_report(tmp_path, capsys):
-    import evaluate
+    from jaxrace.cli import evaluate
 
     out = tmp_path / "ev"
     rc = evaluate.main(["none", "--episodes", "6", "--max-time", "4", "--track", "default",
@@ -80,7 +76,7 @@ def test_script_baselines_report(tmp_path, capsys):
 
 
 def test_make_episodes_needs_policy(tmp_path):
-    from jaxrace.track import load_trackset
+    from jaxrace.tracks.registry import load_trackset
 
     ts, _ = load_trackset(["default"])
     env, envp = E.eval_env(ts, max_time=1.0)

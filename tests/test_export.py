@@ -13,17 +13,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrace import obs_layout as OL
-from jaxrace.config import Config
-from jaxrace.export import (
+from jaxrace.car.runtime import FORMAT_VERSION, Policy, PolicyFormatError
+from jaxrace.observation import layout as OL
+from jaxrace.train.config import Config
+from jaxrace.train.export import (
     export_arrays,
     flax_params_from_policy,
     jax_reference_policy,
     save_policy,
     trainer_norm_eps,
 )
-from jaxrace.inference import FORMAT_VERSION, Policy, PolicyFormatError
-from jaxrace.networks import ActorCritic
+from jaxrace.train.networks import ActorCritic
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {"steer_max": 0.34, "speed_min": 0.0, "speed_max": 3.0}
@@ -167,8 +167,8 @@ def test_checkpoint_adapter_and_script(tmp_path, ring_yaml):
     """A checkpoint written by jaxrace.checkpoint -> scripts/export_policy.py -> Policy.load."""
     from flax import struct
 
-    from jaxrace.checkpoint import save_checkpoint
-    from jaxrace.ppo import RunningStats
+    from jaxrace.train.checkpoint import save_checkpoint
+    from jaxrace.train.ppo import RunningStats
 
     @struct.dataclass
     class MiniState:  # the fields of TrainState the export reads (load_raw needs no target)
@@ -188,7 +188,7 @@ def test_checkpoint_adapter_and_script(tmp_path, ring_yaml):
     pol = Policy.load(out)
     np.testing.assert_array_equal(pol.layers[0][0], params["params"]["actor_0"]["kernel"])
     assert pol.meta["obs_norm"]["count"] == 5000.0 and pol.meta["source"]["update"] == 7
-    from jaxrace.track import load_trackset
+    from jaxrace.tracks.registry import load_trackset
 
     ts, _ = load_trackset(ring_yaml)
     np.testing.assert_array_equal(pol.raceline_xy, np.asarray(ts.line_xy[0]))

@@ -7,7 +7,7 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
-from jaxrace.gym_adapter import RaceGymEnv, RaceVectorEnv
+from jaxrace.env.gym import RaceGymEnv, RaceVectorEnv
 
 
 def test_single_env_passes_check_env():

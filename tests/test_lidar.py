@@ -9,9 +9,9 @@ import pytest
 import yaml
 from conftest import shared_path
 
-from jaxrace import lidar
-from jaxrace.maps import OccupancyMap, distance_field
-from jaxrace.track import TrackData, stack_tracks
+from jaxrace.sim import lidar
+from jaxrace.tracks.maps import OccupancyMap, distance_field
+from jaxrace.tracks.registry import TrackData, stack_tracks
 
 FIXTURES = ["scan_Spielberg_map", "scan_berlin", "scan_columbia", "scan_skirk"]
 

@@ -8,9 +8,15 @@ import pytest
 from conftest import shared_path
 from PIL import Image
 
-from jaxrace.maps import MapError, distance_field, load_map
-from jaxrace.track import TrackData, distance_at, resample_closed, stack_tracks
-from jaxrace.trackio import CsvError, read_centerline_csv, read_raceline_csv, write_raceline_csv
+from jaxrace.curves import resample_closed
+from jaxrace.tracks.formats import (
+    CsvError,
+    read_centerline_csv,
+    read_raceline_csv,
+    write_raceline_csv,
+)
+from jaxrace.tracks.maps import MapError, distance_field, load_map
+from jaxrace.tracks.registry import TrackData, distance_at, stack_tracks
 
 
 def _write_map(tmp_path, img: np.ndarray, mode: str = "L", name="m", **yaml_extra):
@@ -143,7 +149,8 @@ def test_csv_readers(tmp_path):
 
 def test_resample_circle():
     th = np.linspace(0, 2 * np.pi, 37, endpoint=False)
-    pts, length, _ = resample_closed(np.stack([3 * np.cos(th), 3 * np.sin(th)], 1), 256)
+    pts, length, _ = resample_closed(np.stack([3 * np.cos(th), 3 * np.sin(th)], 1), 256,
+                                     return_knot_s=True)
     assert length == pytest.approx(2 * np.pi * 3, rel=1e-3)
     seg = np.hypot(*np.diff(np.concatenate([pts, pts[:1]]), axis=0).T)
     assert seg.std() / seg.mean() < 1e-2

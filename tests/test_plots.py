@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jaxrace import plots
-from jaxrace.track import load_trackset
+from jaxrace.eval import plots
+from jaxrace.tracks.registry import load_trackset
 
 
 @pytest.fixture(scope="module")

@@ -21,17 +21,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrace import checkpoint as ckpt
-from jaxrace import obs_layout as OL
-from jaxrace.config import (
+from jaxrace.observation import layout as OL
+from jaxrace.train import checkpoint as ckpt
+from jaxrace.train.config import (
     Config,
     ConfigError,
     HyperParams,
     enable_compilation_cache,
     parse_overrides,
 )
-from jaxrace.networks import ActorCritic, make_dist
-from jaxrace.ppo import PPO, compute_gae
+from jaxrace.train.networks import ActorCritic, make_dist
+from jaxrace.train.ppo import PPO, compute_gae
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -269,8 +269,8 @@ def test_hyperparams_are_traced(small):
 
 _SHARDED = r"""
 import json, jax, numpy as np
-from jaxrace.config import Config, enable_compilation_cache
-from jaxrace.ppo import PPO
+from jaxrace.train.config import Config, enable_compilation_cache
+from jaxrace.train.ppo import PPO
 enable_compilation_cache()
 cfg = Config(track=("default",), num_envs=8, num_steps=8, num_updates=2, num_minibatches=2,
              update_epochs=1, hidden=(32, 32), max_time=4.0, chunk_updates=1,

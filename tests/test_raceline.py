@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import shared_path
 
-from jaxrace.maps import OccupancyMap
-from jaxrace.raceline import (
+from jaxrace.tracks.formats import CsvError, read_centerline_csv, read_raceline_csv
+from jaxrace.tracks.generator import rasterise_track, stadium_centerline
+from jaxrace.tracks.maps import OccupancyMap
+from jaxrace.tracks.raceline import (
     CAR_WIDTH,
     RACETRACKS_LIMITS,
     RacelineError,
@@ -22,8 +23,6 @@ from jaxrace.raceline import (
     velocity_profile,
     wall_clearance,
 )
-from jaxrace.trackgen import rasterise_track, stadium_centerline
-from jaxrace.trackio import CsvError, read_centerline_csv, read_raceline_csv
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -154,10 +153,9 @@ def test_errors_narrow_track_and_bad_input():
 
 
 def test_cli_on_centerline_csv_with_sibling_map(tmp_path, capsys):
-    sys.path.insert(0, str(REPO / "scripts"))
-    import make_raceline
+    from jaxrace.cli import raceline as make_raceline
 
-    src = REPO / "tracks" / "lab_loop" / "lab_loop_centerline.csv"
+    src = REPO / "jaxrace" / "tracks" / "data" / "lab_loop" / "lab_loop_centerline.csv"
     if not src.is_file():
         pytest.skip("shipped lab_loop track missing")
     out = tmp_path / "rl.csv"
@@ -181,7 +179,7 @@ def test_cli_on_centerline_csv_with_sibling_map(tmp_path, capsys):
 
 def test_spielberg_quality_matches_shipped():
     d = shared_path("tracks", "Spielberg")
-    from jaxrace.maps import load_map
+    from jaxrace.tracks.maps import load_map
 
     m = load_map(d / "Spielberg_map.yaml")
     res = min_curvature_raceline(read_centerline_csv(d / "Spielberg_centerline.csv"), m)

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxrace.config import Config, ConfigError, enable_compilation_cache
-from jaxrace.sweep import grid_settings, parse_grid, run_sweep, write_results
+from jaxrace.train.config import Config, ConfigError, enable_compilation_cache
+from jaxrace.train.sweep import grid_settings, parse_grid, run_sweep, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 GRID = ["lr=1e-4,2e-3"]

@@ -9,9 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxrace.maps import load_map
-from jaxrace.raceline import CAR_WIDTH, RACETRACKS_LIMITS, wall_clearance
-from jaxrace.trackgen import (
+from jaxrace.tracks.formats import read_centerline_csv, read_raceline_csv
+from jaxrace.tracks.generator import (
     TrackGenError,
     check_track,
     generate_track,
@@ -19,7 +18,8 @@ from jaxrace.trackgen import (
     stadium_centerline,
     turning_radius,
 )
-from jaxrace.trackio import read_centerline_csv, read_raceline_csv
+from jaxrace.tracks.maps import load_map
+from jaxrace.tracks.raceline import CAR_WIDTH, RACETRACKS_LIMITS, wall_clearance
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = ["default", "narrow", "lab_loop", "varying"]
@@ -62,7 +62,7 @@ def test_overlap_check_rejects_touching_parts():
 def test_rasterised_map_matches_widths():
     tr = generate_track(2, length=50.0, width=1.5)
     free, origin = rasterise_track(tr.centerline, 0.05, 0.3)
-    from jaxrace.maps import OccupancyMap
+    from jaxrace.tracks.maps import OccupancyMap
 
     m = OccupancyMap(free, 0.05, origin)
     c = tr.centerline
@@ -111,7 +111,7 @@ def _check_raceline(rl, limits=RACETRACKS_LIMITS):
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_track_loads_and_is_valid(name):
-    d = REPO / "tracks" / name
+    d = REPO / "jaxrace" / "tracks" / "data" / name
     m = load_map(d / f"{name}_map.yaml")
     c = read_centerline_csv(d / f"{name}_centerline.csv")
     rl = read_raceline_csv(d / f"{name}_raceline.csv")
@@ -123,13 +123,13 @@ def test_shipped_track_loads_and_is_valid(name):
 
 
 def test_shipped_set_sizes_and_readme():
-    total = sum(p.stat().st_size for p in (REPO / "tracks").rglob("*") if p.is_file())
+    total = sum(p.stat().st_size for p in (REPO / "jaxrace" / "tracks" / "data").rglob("*") if p.is_file())
     assert total < 2 * 1024 * 1024
-    readme = (REPO / "tracks" / "README.md").read_text()
+    readme = (REPO / "jaxrace" / "tracks" / "data" / "README.md").read_text()
     for name in SHIPPED:
         assert f"| {name} |" in readme
-    lens = {n: read_centerline_csv(REPO / "tracks" / n / f"{n}_centerline.csv") for n in SHIPPED}
-    from jaxrace.centerline import loop_length
+    lens = {n: read_centerline_csv(REPO / "jaxrace" / "tracks" / "data" / n / f"{n}_centerline.csv") for n in SHIPPED}
+    from jaxrace.tracks.centerline import loop_length
 
     assert 60 <= loop_length(lens["default"]) <= 120
     assert np.allclose(lens["default"][:, 2:].sum(axis=1), 2.2)

@@ -197,7 +197,7 @@ SIM_SETTINGS = REAL_CAR.replace(
 
 def default_track() -> str:
     """The shipped ``tracks/default`` map if present, else the shared Spielberg map."""
-    from jaxrace.track import TRACKS_DIR
+    from jaxrace.tracks.registry import TRACKS_DIR
 
     p = TRACKS_DIR / "default" / "default_map.yaml"
     if p.is_file():
@@ -320,9 +320,9 @@ def _rollout_fn(cfg: SimConfig):
     import jax
     import jax.numpy as jnp
 
-    from jaxrace import drivers
-    from jaxrace.dynamics import ISLIP, IV, IYAW_RATE
-    from jaxrace.env import EnvConfig, RaceEnv
+    from jaxrace.env import drivers
+    from jaxrace.env.core import EnvConfig, RaceEnv
+    from jaxrace.sim.dynamics import ISLIP, IV, IYAW_RATE
 
     fields = {f.name for f in dataclasses.fields(EnvConfig)}
     extra = {"sensor_noise": True} if "sensor_noise" in fields else {}  # the scan range noise
@@ -360,7 +360,7 @@ def _rollout_fn(cfg: SimConfig):
 
 @lru_cache(maxsize=4)
 def _trackset(track: str):
-    from jaxrace.track import load_trackset
+    from jaxrace.tracks.registry import load_trackset
 
     return load_trackset(track)[0]
 
@@ -532,7 +532,7 @@ class OpponentEstimator:
         vdir = math.atan2(x[3], x[2])
         z = yaw + math.pi * round((vdir - yaw) / math.pi)
         am = np.array([True])
-        hx = lambda sig: np.arctan2(sig[:, 3], sig[:, 2])[:, None]  # noqa: E731
+        hx = lambda sig: np.arctan2(sig[:, 3], sig[:, 2])[:, None]
         s = self.s
         xn, Pn, inf = U.ukf_update(x, np.asarray(self.state.P), np.array([z]), hx,
                                    np.array([[self.heading_sigma ** 2]]), s.alpha, s.beta,
@@ -836,8 +836,8 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
     """
     if warmup_s < 0:
         raise ValueError(f"warmup_s must be >= 0, got {warmup_s}")
-    cat = lambda a: np.concatenate([getattr(r, a) for r in results]) if results else np.zeros(0)  # noqa: E731
-    cat2 = lambda a: np.concatenate([getattr(r, a).reshape(-1, 2) for r in results])  # noqa: E731
+    cat = lambda a: np.concatenate([getattr(r, a) for r in results]) if results else np.zeros(0)
+    cat2 = lambda a: np.concatenate([getattr(r, a).reshape(-1, 2) for r in results])
     ox, og = cat2("out_x"), cat2("out_gt")
     have = np.all(np.isfinite(ox), axis=1)
     t_init = []  # per episode: first initialised output time (inf if never)

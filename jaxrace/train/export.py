@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 
 from jaxrace import __version__
-from jaxrace import obs_layout as OL
-from jaxrace.inference import FORMAT_NAME, FORMAT_VERSION, Policy
+from jaxrace.car.runtime import FORMAT_NAME, FORMAT_VERSION, Policy
+from jaxrace.observation import layout as OL
 
 __all__ = [
     "checkpoint_export_inputs",
@@ -61,7 +61,7 @@ _ENV_KEYS = ("steer_max", "speed_min", "speed_max")
 
 def trainer_norm_eps() -> float:
     """The eps of the trainer's observation normaliser (jaxrace.ppo; imports JAX)."""
-    from jaxrace import ppo
+    from jaxrace.train import ppo
 
     return float(getattr(ppo, "NORM_EPS", getattr(ppo, "_NORM_EPS", None)))
 
@@ -196,10 +196,10 @@ def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = 
     are built as `jaxrace.ppo.PPO` builds them (EnvParams defaults, speed_max from the Config);
     the raceline is the env's resampled line of `track` (default: the Config's first track).
     """
-    from jaxrace.checkpoint import load_raw
-    from jaxrace.config import Config
-    from jaxrace.env import EnvConfig, RaceEnv
-    from jaxrace.track import load_trackset
+    from jaxrace.env.core import EnvConfig, RaceEnv
+    from jaxrace.tracks.registry import load_trackset
+    from jaxrace.train.checkpoint import load_raw
+    from jaxrace.train.config import Config
 
     checkpoint = Path(checkpoint)
     if not (checkpoint / "meta.json").is_file() and (checkpoint / "checkpoint").is_dir():
@@ -250,9 +250,9 @@ def jax_reference_policy(params, obs_mean, obs_var, config_dict: Mapping[str, An
     import jax
     import jax.numpy as jnp
 
-    from jaxrace.config import Config
-    from jaxrace.networks import ActorCritic
-    from jaxrace.ppo import PPO, RunningStats
+    from jaxrace.train.config import Config
+    from jaxrace.train.networks import ActorCritic
+    from jaxrace.train.ppo import PPO, RunningStats
 
     cfg = Config.from_dict(dict(config_dict))
     shell = object.__new__(PPO)

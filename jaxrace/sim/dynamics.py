@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxrace.geometry import PI, _xp, wrap_angle, wrap_angle_2pi
-from jaxrace.params import VehicleParams
+from jaxrace.sim.params import VehicleParams
 
 G = 9.81  # gravity (m/s^2), as in f1tenth_gym
 ST_SWITCH_SPEED = 0.5  # |v| below this the ST model uses the kinematic equations (m/s)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace.config import SWEEP_KEYS, Config, ConfigError, HyperParams
+from jaxrace.train.config import SWEEP_KEYS, Config, ConfigError, HyperParams
 
 __all__ = [
     "SweepResult",
@@ -88,7 +88,7 @@ class SweepResult:
 def run_sweep(cfg: Config, settings: list[dict[str, float]], num_seeds: int = 1, tracks=None,
               progress: bool = True) -> SweepResult:
     """Train len(settings) x num_seeds runs as one vmapped program, in chunks of updates."""
-    from jaxrace.ppo import PPO
+    from jaxrace.train.ppo import PPO
 
     if cfg.num_devices != 1:
         raise ConfigError("sweeps vmap runs on one device: set num_devices=1")

@@ -12,9 +12,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxrace import obs_layout as OL
-from jaxrace.env import EnvParams, EnvState
-from jaxrace.observation import line_points_at
+from jaxrace.env.core import EnvParams, EnvState
+from jaxrace.observation import layout as OL
+from jaxrace.observation.builder import line_points_at
 
 __all__ = ["follow_the_gap", "pure_pursuit", "pure_pursuit_steer", "speed_to_action"]
 

@@ -30,9 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace import drivers, dynamics
-from jaxrace import obs_layout as OL
-from jaxrace.env import EnvConfig, EnvParams, RaceEnv
+from jaxrace.env import drivers
+from jaxrace.env.core import EnvConfig, EnvParams, RaceEnv
+from jaxrace.observation import layout as OL
+from jaxrace.sim import dynamics
 
 __all__ = [
     "METRIC_KEYS",
@@ -108,9 +109,9 @@ def load_policy(checkpoint, tracks) -> Policy:
     """Load the deterministic policy of a checkpoint (its directory or the run directory)."""
     from flax import serialization
 
-    from jaxrace import checkpoint as ck
-    from jaxrace.config import Config
-    from jaxrace.ppo import PPO, RunningStats
+    from jaxrace.train import checkpoint as ck
+    from jaxrace.train.config import Config
+    from jaxrace.train.ppo import PPO, RunningStats
 
     p = Path(checkpoint)
     if not (p / ck.META_FILE).is_file() and (p / "checkpoint" / ck.META_FILE).is_file():
@@ -322,7 +323,7 @@ def run_estimated(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None
     step per control step; each env has its own estimator. Returns (rec like make_episodes',
     trace of episode 0 with est_pose (T, 3) and est_ok (T,) added, or None).
     """
-    from jaxrace.observation import build_observation, project
+    from jaxrace.observation.builder import build_observation, project
     from jaxrace.perception.sim import OpponentEstimator
 
     if env.config.scan_mode != "full":

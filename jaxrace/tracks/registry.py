@@ -10,7 +10,7 @@ with a per-env `track_id` instead:
 - raceline arrays (T, N, ...): the reference line resampled to N points evenly spaced in arc
   length (spacing `ds` = lap length / N differs per track), so tracks of any length stack.
 
-Host-side loading (`load_track`) resolves a name from the registry in the repository's `tracks/`
+Host-side loading (`load_track`) resolves a name from the registry in the package's `tracks/data/`
 folder, or any F1TENTH map yaml; a missing centerline or raceline is generated and cached.
 """
 
@@ -20,6 +20,7 @@ import dataclasses
 import hashlib
 import os
 from collections.abc import Sequence
+from importlib import resources
 from pathlib import Path
 
 import jax
@@ -27,13 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxrace.maps import MapError, OccupancyMap, distance_field, load_map
-from jaxrace.trackio import (
+from jaxrace.curves import resample_closed
+from jaxrace.tracks.formats import (
     read_centerline_csv,
     read_raceline_csv,
     write_centerline_csv,
     write_raceline_csv,
 )
+from jaxrace.tracks.maps import MapError, OccupancyMap, distance_field, load_map
 
 __all__ = [
     "DEFAULT_TRACK",
@@ -44,12 +46,11 @@ __all__ = [
     "distance_at",
     "load_track",
     "load_trackset",
-    "resample_closed",
     "resolve_track",
     "stack_tracks",
 ]
 
-TRACKS_DIR = Path(__file__).resolve().parents[1] / "tracks"
+TRACKS_DIR = Path(str(resources.files("jaxrace.tracks") / "data"))  # shipped tracks (package data)
 DEFAULT_TRACK = "default"
 DEFAULT_NUM_POINTS = 1024
 
@@ -112,23 +113,16 @@ class TrackSet:
         return self.length / self.num_points
 
 
-def resample_closed(xy: np.ndarray, n: int) -> tuple[np.ndarray, float, np.ndarray]:
-    """Resample a closed polyline (M, 2) (open representation) at n points evenly in arc length.
-
-    Returns (points (n, 2), lap length (m), the arc length of each input point (M,)). A periodic
-    cubic spline through the input points; the numpy-only implementation lives in
-    `jaxrace.inference` so that the car resamples a raceline exactly as the env does.
-    """
-    from jaxrace.inference import resample_closed_np
-
-    return resample_closed_np(xy, n, return_knot_s=True)
+def _resample_knots(xy: np.ndarray, n: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """(points (n, 2), lap length m, arc length of each input point (M,)): `curves.resample_closed`."""
+    return resample_closed(xy, n, return_knot_s=True)
 
 
 def _line_from_raceline(raceline: np.ndarray, sdf: np.ndarray, m: OccupancyMap, n: int):
     """(n, 7) [s, x, y, psi, kappa, vx, width] from an (M, 7) raceline; also the lap length."""
     from scipy.interpolate import CubicSpline
 
-    pts, length, s_in = resample_closed(raceline[:, 1:3], n)
+    pts, length, s_in = _resample_knots(raceline[:, 1:3], n)
     s = np.arange(n) * length / n
     closed = np.concatenate([pts, pts[:1]])
     sp = CubicSpline(np.append(s, length), closed, bc_type="periodic")
@@ -151,7 +145,7 @@ def _line_from_raceline(raceline: np.ndarray, sdf: np.ndarray, m: OccupancyMap, 
 
 
 def available_tracks() -> list[str]:
-    """Names of the tracks shipped in the repository's tracks/ folder."""
+    """Names of the tracks shipped with the package (jaxrace/tracks/data)."""
     if not TRACKS_DIR.is_dir():
         return []
     return sorted(p.name for p in TRACKS_DIR.iterdir() if (p / f"{p.name}_map.yaml").is_file())
@@ -227,14 +221,14 @@ def load_track(
         if centerline is None and cached_center.is_file():
             centerline = read_centerline_csv(cached_center)
         if centerline is None:
-            from jaxrace.centerline import extract_centerline
+            from jaxrace.tracks.centerline import extract_centerline
 
             centerline = extract_centerline(m)
             write_centerline_csv(cached_center, centerline)
         if cached_race.is_file():
             raceline = read_raceline_csv(cached_race)
         else:
-            from jaxrace.raceline import raceline_from_centerline
+            from jaxrace.tracks.raceline import raceline_from_centerline
 
             raceline = raceline_from_centerline(centerline, occ_map=m, **(raceline_kwargs or {}))
             write_raceline_csv(cached_race, raceline)

@@ -222,7 +222,7 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
             "track loop (an open corridor or a single room?)")
     cands.sort(key=lambda c: (c[0], c[1]))
     loop_rc = None
-    for border, _, i, sl, comp, hole_lab, hole_id in cands:
+    for _border, _, _i, sl, comp, hole_lab, hole_id in cands:
         loop_rc = _loop_in_component(comp, hole_lab, hole_id)
         if loop_rc is not None:
             loop_rc = loop_rc + np.array([sl[0].start, sl[1].start])

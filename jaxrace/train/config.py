@@ -20,7 +20,7 @@ from typing import Any
 
 from flax import struct
 
-from jaxrace.env import REWARD_TERMS, RewardWeights
+from jaxrace.env.core import REWARD_TERMS, RewardWeights
 
 __all__ = [
     "PRESETS",

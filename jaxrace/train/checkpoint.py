@@ -27,8 +27,8 @@ import jax
 import numpy as np
 from flax import serialization
 
-from jaxrace import obs_layout as OL
-from jaxrace.config import Config
+from jaxrace.observation import layout as OL
+from jaxrace.train.config import Config
 
 __all__ = [
     "FORMAT_VERSION",
@@ -122,7 +122,7 @@ def load_raw(directory) -> tuple[dict, dict]:
         raise CheckpointError(f"checkpoint {directory} lacks {STATE_FILE}")
     try:
         sd = serialization.msgpack_restore(f.read_bytes())
-    except Exception as e:  # noqa: BLE001  (msgpack raises many types)
+    except Exception as e:
         raise CheckpointError(f"corrupt {f}: {e}") from None
     return sd, meta
 

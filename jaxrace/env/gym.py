@@ -1,6 +1,6 @@
 """Gymnasium adapters of the JAX racing env, for car 0 (needs the optional extra `gym`).
 
-    from jaxrace.gym_adapter import RaceVectorEnv, RaceGymEnv
+    from jaxrace.env.gym import RaceVectorEnv, RaceGymEnv
     envs = RaceVectorEnv(num_envs=64, track="default", opponent="pure_pursuit:1.5")
     obs, info = envs.reset(seed=0)                    # obs (64, 162) float32 numpy
     obs, rew, term, trunc, info = envs.step(actions)  # actions (64, 2) in [-1, 1]
@@ -39,8 +39,8 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError("jaxrace.gym_adapter needs gymnasium: pip install 'jaxrace[gym]'") from e
 
-from jaxrace import obs_layout as OL
-from jaxrace.env import EnvConfig, RaceEnv
+from jaxrace.env.core import EnvConfig, RaceEnv
+from jaxrace.observation import layout as OL
 
 __all__ = ["RaceGymEnv", "RaceVectorEnv"]
 
@@ -49,7 +49,7 @@ INFO_KEYS = ("valid", "laps", "overtakes", "lap_time", "wall_collision", "car_co
 
 
 def _tracks(track):
-    from jaxrace.track import TrackSet, load_trackset
+    from jaxrace.tracks.registry import TrackSet, load_trackset
 
     if isinstance(track, TrackSet):
         return track
@@ -72,8 +72,8 @@ class RaceVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 8, track="default",
                  opponent: str | Callable = "pure_pursuit:1.5",
                  env_config: EnvConfig | None = None, **params: Any):
-        from jaxrace import drivers
-        from jaxrace.evaluation import parse_opponent
+        from jaxrace.env import drivers
+        from jaxrace.eval.evaluate import parse_opponent
 
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxrace.env import EnvParams, RaceEnv
+from jaxrace.env.core import EnvParams, RaceEnv
 
 __all__ = ["VecEnv", "episode_stats"]
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from jaxrace import obs_layout as L
+from jaxrace.observation import layout as L
 
 __all__ = ["build_observation", "clean_scan", "line_heading_at", "line_points_at", "project"]
 

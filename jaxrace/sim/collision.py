@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace.track import TrackSet, distance_at
+from jaxrace.tracks.registry import TrackSet, distance_at
 
 __all__ = ["boxes_overlap", "corners", "footprint_points", "pairwise_collisions", "wall_collision"]
 

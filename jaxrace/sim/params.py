@@ -14,6 +14,8 @@ from typing import Any
 import numpy as np
 from flax import struct
 
+from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH, LF, LR
+
 
 @struct.dataclass
 class VehicleParams:
@@ -26,8 +28,8 @@ class VehicleParams:
     mu: Any = 1.0489  # tyre-road friction coefficient (-)
     C_Sf: Any = 4.718  # front cornering stiffness coefficient (1/rad)
     C_Sr: Any = 5.4562  # rear cornering stiffness coefficient (1/rad)
-    lf: Any = 0.15875  # CoG to front axle (m)
-    lr: Any = 0.17145  # CoG to rear axle (m)
+    lf: Any = LF  # CoG to front axle (m)
+    lr: Any = LR  # CoG to rear axle (m)
     h: Any = 0.074  # CoG height (m)
     m: Any = 3.74  # mass (kg)
     I: Any = 0.04712  # yaw moment of inertia (kg m^2)
@@ -39,8 +41,8 @@ class VehicleParams:
     a_max: Any = 9.51  # max |acceleration| (m/s^2)
     v_min: Any = -5.0  # min speed (m/s), must be < 0
     v_max: Any = 20.0  # max speed (m/s)
-    width: Any = 0.31  # body width (m)
-    length: Any = 0.58  # body length (m)
+    width: Any = CAR_WIDTH  # body width (m)
+    length: Any = CAR_LENGTH  # body length (m)
 
     @property
     def wheelbase(self):

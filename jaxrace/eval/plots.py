@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxrace import obs_layout as OL
+from jaxrace.observation import layout as OL
 
 __all__ = [
     "make_replay",

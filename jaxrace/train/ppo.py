@@ -64,12 +64,12 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxrace import drivers
-from jaxrace import obs_layout as OL
-from jaxrace.config import Config, HyperParams
-from jaxrace.env import EnvConfig, EnvParams, RaceEnv
-from jaxrace.networks import ActorCritic, make_dist
-from jaxrace.wrappers import VecEnv
+from jaxrace.env import drivers
+from jaxrace.env.core import EnvConfig, EnvParams, RaceEnv
+from jaxrace.env.wrappers import VecEnv
+from jaxrace.observation import layout as OL
+from jaxrace.train.config import Config, HyperParams
+from jaxrace.train.networks import ActorCritic, make_dist
 
 __all__ = [
     "AXIS",
@@ -204,7 +204,7 @@ class PPO:
             raise TypeError(f"config must be a jaxrace.config.Config, got {type(config)}")
         self.cfg = cfg = config
         if tracks is None:
-            from jaxrace.track import load_trackset
+            from jaxrace.tracks.registry import load_trackset
 
             tracks, _ = load_trackset(list(cfg.track))
         self.tracks = tracks
@@ -647,7 +647,7 @@ def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: fl
     if config.num_agents != 2:
         raise ValueError("make_evaluate needs num_agents == 2")
     if tracks is None:
-        from jaxrace.track import load_trackset
+        from jaxrace.tracks.registry import load_trackset
 
         tracks, _ = load_trackset(list(config.track))
     cfg = config.replace(num_envs=num_envs, num_devices=1, pursuit_frac=0.0, pool_frac=0.0,

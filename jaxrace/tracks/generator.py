@@ -331,9 +331,9 @@ def write_track_files(out_dir: str | Path, name: str, track: GeneratedTrack, *, 
     """Write DIR/NAME_map.{png,yaml}, NAME_centerline.csv, NAME_raceline.csv (minimum
     curvature, speed profile with `limits`, |kappa| <= kappa_factor / turning radius) and
     NAME_preview.png. Returns a summary dict (paths, length, widths, lap time, ...)."""
+    from .formats import write_centerline_csv, write_raceline_csv
     from .maps import load_map
     from .raceline import CAR_WIDTH, RACETRACKS_LIMITS, min_curvature_raceline, plot_raceline
-    from .trackio import write_centerline_csv, write_raceline_csv
 
     limits = RACETRACKS_LIMITS if limits is None else limits
     vehicle_width = CAR_WIDTH if vehicle_width is None else vehicle_width

@@ -27,14 +27,14 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxrace import dynamics, lidar
-from jaxrace import obs_layout as OL
-from jaxrace.collision import footprint_points, pairwise_collisions, wall_collision
-from jaxrace.dynamics import CarState
 from jaxrace.geometry import wrap_angle
-from jaxrace.observation import build_observation, line_heading_at, line_points_at, project
-from jaxrace.params import VehicleParams
-from jaxrace.track import TrackSet
+from jaxrace.observation import layout as OL
+from jaxrace.observation.builder import build_observation, line_heading_at, line_points_at, project
+from jaxrace.sim import dynamics, lidar
+from jaxrace.sim.collision import footprint_points, pairwise_collisions, wall_collision
+from jaxrace.sim.dynamics import CarState
+from jaxrace.sim.params import VehicleParams
+from jaxrace.tracks.registry import TrackSet
 
 __all__ = [
     "REWARD_TERMS",

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace.track import TrackSet
+from jaxrace.tracks.registry import TrackSet
 
 __all__ = ["LidarSpec", "beam_angles", "box_ranges", "march", "scan", "scan_poses"]
 
@@ -204,8 +204,8 @@ def scan_poses(
 ) -> np.ndarray:
     """Host helper: scans (K, num_beams) for poses (K, 3) on a map yaml; opp_poses (K, 3) with
     NaN rows for "no second car". Uses f1tenth_gym's binarisation by default (for parity)."""
-    from jaxrace.maps import distance_field, load_map
-    from jaxrace.track import TrackData, stack_tracks
+    from jaxrace.tracks.maps import distance_field, load_map
+    from jaxrace.tracks.registry import TrackData, stack_tracks
 
     m = load_map(map_yaml, binarize=binarize)
     sdf = distance_field(m)

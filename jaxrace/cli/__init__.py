@@ -1,0 +1,1 @@
+"""Command-line entry points (`jaxrace-*` console scripts; scripts/ holds thin wrappers)."""

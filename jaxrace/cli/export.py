@@ -1,0 +1,156 @@
+"""Export a trained checkpoint to a numpy-only policy file for the car (jaxrace.inference).
+
+    python scripts/export_policy.py runs/x/checkpoint --out policy.npz [--track NAME]
+    python scripts/export_policy.py --random-init --track ring.yaml --out policy.npz  # testing
+
+The file holds the actor weights (named, in order), activation, the observation normaliser's
+statistics (eps, clip), action scaling, the observation layout (version + parameters), a format
+version and the env's resampled raceline (see jaxrace.export). After writing, the file is loaded
+with jaxrace.inference and its mean action compared with the trainer's JAX policy on random
+observations (--no-verify skips this); exit status 1 if they differ by more than 1e-5.
+
+--random-init writes an untrained network (ActorCritic init, seed --seed, head scaled by
+--head-scale) with a synthetic normaliser: a stand-in for tests and benchmarks only. With
+--demo-speed V, two of its hidden units are set to steer by pure pursuit of the ego's 2 m
+waypoint at V m/s (identity normaliser; the other units add small noise), so the car loop
+shows laps without a trained checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def random_inputs(track: str, seed: int, hidden, head_scale: float, activation: str,
+                  action_dist: str, demo_speed: float | None = None) -> dict:
+    """export_arrays inputs of an untrained network on `track` (testing stand-in)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrace.env.core import EnvParams
+    from jaxrace.observation.builder import layout as OL
+    from jaxrace.tracks.registry import load_trackset
+    from jaxrace.train.config import Config
+    from jaxrace.train.networks import ActorCritic
+
+    cfg = Config().replace(track=(track,), hidden=tuple(hidden), activation=activation,
+                           action_dist=action_dist)
+    net = ActorCritic(hidden=cfg.hidden, activation=cfg.activation,
+                      init_log_std=cfg.init_log_std)
+    params = jax.tree.map(np.array, net.init(jax.random.PRNGKey(seed),
+                                               jnp.zeros((1, OL.OBS_SIZE))))
+    params["params"]["actor_out"]["kernel"] = params["params"]["actor_out"]["kernel"] * head_scale
+    rng = np.random.default_rng(seed)
+    mean = (0.1 * rng.normal(size=OL.OBS_SIZE)).astype(np.float32)
+    var = rng.uniform(0.05, 2.0, OL.OBS_SIZE).astype(np.float32)
+    if demo_speed is not None:
+        _pursuit_units(params["params"], cfg, demo_speed)
+        mean = np.zeros(OL.OBS_SIZE, np.float32)
+        var = np.full(OL.OBS_SIZE, 1.0 - 1e-4, np.float32)  # sqrt(var + eps) = 1
+    ts, _ = load_trackset([track])
+    d = EnvParams.__dataclass_fields__
+    env = {"steer_max": d["steer_max"].default, "speed_min": d["speed_min"].default,
+           "speed_max": cfg.speed_max, "dt": d["dt"].default, "substeps": cfg.substeps,
+           "lidar_iterations": cfg.lidar_iterations,
+           "lidar_refine_iterations": cfg.lidar_refine_iterations}
+    return dict(params=params, obs_mean=mean, obs_var=var, obs_count=1.0,
+                config_dict=cfg.to_dict(), env_dict=env, raceline_xy=np.asarray(ts.line_xy[0]),
+                raceline_length=float(ts.length[0]), track=track,
+                source={"random_init": seed, "head_scale": head_scale, "demo_speed": demo_speed})
+
+
+def _pursuit_units(p: dict, cfg, speed: float) -> None:
+    """Hidden units 0/1 of every layer carry +-y of the ego's 2nd waypoint (relu pair); the
+    head steers atan-free pure pursuit, steer = l 2 y / d^2 (d = 2 m), at a constant speed."""
+    from jaxrace.env.core import EnvParams
+    from jaxrace.observation.builder import layout as OL
+    from jaxrace.sim.params import VehicleParams
+
+    if cfg.activation != "relu" or cfg.action_dist != "gaussian":
+        raise SystemExit("--demo-speed needs --activation relu --action-dist gaussian")
+    d = EnvParams.__dataclass_fields__
+    steer_max, v_lo = d["steer_max"].default, d["speed_min"].default
+    wb = VehicleParams().lf + VehicleParams().lr
+    y_slot = OL.EGO_WPTS[0] + 3  # waypoint 2 (2 m ahead), its y; obs = y / POS_SCALE
+    gain = wb * 2.0 / 4.0 / steer_max * OL.POS_SCALE  # normalised steer per obs unit
+    names = [f"actor_{i}" for i in range(len(cfg.hidden))]
+    for k, name in enumerate(names):
+        w = p[name]["kernel"]
+        w[:, :2] = 0.0
+        if k == 0:
+            w[y_slot, 0], w[y_slot, 1] = 1.0, -1.0
+        else:
+            w[0, 0], w[1, 1] = 1.0, 1.0
+        p[name]["bias"][:2] = 0.0
+    out = p["actor_out"]
+    out["kernel"][:2, :] = 0.0
+    out["kernel"][0, 0], out["kernel"][1, 0] = gain, -gain
+    a1 = 2.0 * (speed - v_lo) / (cfg.speed_max - v_lo) - 1.0
+    out["bias"][:] = [0.0, float(np.arctanh(np.clip(a1, -0.999, 0.999)))]
+
+
+def verify(path: Path, inputs: dict, n: int = 1000) -> float:
+    """Max |numpy mean action - trainer's JAX mean action| over n random observations."""
+    from jaxrace.car.runtime import Policy
+    from jaxrace.train.export import jax_reference_policy
+
+    pol = Policy.load(path)
+    ref = jax_reference_policy(inputs["params"], inputs["obs_mean"], inputs["obs_var"],
+                               inputs["config_dict"])
+    rng = np.random.default_rng(0)
+    obs = (inputs["obs_mean"] + np.sqrt(inputs["obs_var"]) * 2.0
+           * rng.normal(size=(n, len(inputs["obs_mean"])))).astype(np.float32)
+    return float(np.abs(pol.act_normalized(obs) - np.asarray(ref(obs))).max())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("checkpoint", nargs="?", help="checkpoint directory (jaxrace.checkpoint)")
+    ap.add_argument("--out", required=True, help="output policy file (.npz)")
+    ap.add_argument("--track", default=None,
+                    help="track whose raceline to store (default: the run's first track)")
+    ap.add_argument("--no-verify", action="store_true", help="skip the JAX parity check")
+    ap.add_argument("--random-init", action="store_true", help="untrained network (testing)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--hidden", default="256,256")
+    ap.add_argument("--activation", default="relu")
+    ap.add_argument("--action-dist", default="gaussian")
+    ap.add_argument("--head-scale", type=float, default=1.0)
+    ap.add_argument("--demo-speed", type=float, default=None,
+                    help="with --random-init: pure-pursuit units at this speed (m/s)")
+    args = ap.parse_args(argv)
+
+    from jaxrace.train.export import checkpoint_export_inputs, export_arrays, save_policy
+
+    if args.random_init == (args.checkpoint is not None):
+        ap.error("give a CHECKPOINT or --random-init (not both)")
+    if args.random_init:
+        if args.track is None:
+            ap.error("--random-init needs --track")
+        hidden = [int(h) for h in args.hidden.split(",") if h.strip()]
+        inputs = random_inputs(args.track, args.seed, hidden, args.head_scale, args.activation,
+                               args.action_dist, args.demo_speed)
+    else:
+        inputs = checkpoint_export_inputs(args.checkpoint, args.track)
+    arrays = export_arrays(**inputs)
+    out = save_policy(args.out, arrays)
+    size = out.stat().st_size / 1024
+    cfg = inputs["config_dict"]
+    print(f"wrote {out} ({size:.0f} kB): hidden {cfg['hidden']} {cfg['activation']} "
+          f"{cfg['action_dist']}, track {inputs['track']} "
+          f"(L = {inputs['raceline_length']:.2f} m, N = {len(inputs['raceline_xy'])})")
+    if not args.no_verify:
+        err = verify(out, inputs)
+        print(f"verify: max |numpy - JAX| mean action = {err:.2e} on 1000 observations")
+        if err > 1e-5:
+            print("error: the exported policy does not reproduce the JAX policy", file=sys.stderr)
+            return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

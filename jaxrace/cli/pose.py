@@ -1,0 +1,211 @@
+#!/usr/bin/env python
+"""Score the opponent-pose estimator on a real-car log (causal replay) or on simulated two-car
+runs, or calibrate it.
+
+  python scripts/estimate_pose.py --log FILE.csv [--rows 9:246] [--plot OUT.png] [--smoother] --json
+  python scripts/estimate_pose.py --calibrate --log logged_data.csv
+  python scripts/estimate_pose.py --episodes 100 [--track T] [--seed S] [--plot OUT.png] --json
+  python scripts/estimate_pose.py --calibrate --episodes 20 [--seed 1000]
+
+``--rows A:B``: 1-based data rows, inclusive, as the log README counts them (9:246 = the paper's
+rows, file lines 10-247). The filter is fed every row from the first up to B; rows A..B are
+scored with the estimate right after their own update. The last line printed is one JSON
+object (with --json): {"rmse": {"lidar", "depth", "yolo", "ukf", "paper_ukf"[, "smoother"]}:
+[x, y], "rows", "file"}; "ukf" is always the causal filter, "smoother" the offline RTS pass.
+
+``--episodes N``: N simulated runs (jaxrace.perception.sim: RaceEnv in JAX with full scans, the
+LiDAR detector and the simulated camera at the paper's rates and noise, the UKF with
+jaxrace.perception.sim.SIM_SETTINGS, scored at 10 Hz in the ego frame). ``--track``: a track
+name or map yaml (default: tracks/default, else the shared Spielberg map). The last line (with
+--json) is {"rmse": {"lidar", "depth", "yolo", "ukf"}: [x, y], "track_loss_rate",
+"wrong_cluster_share", "episodes", ...}; see jaxrace.perception.sim.summarize for the
+definitions. ``--calibrate --episodes N`` refits the simulated sensor models instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+from jaxrace.perception import logs as L
+from jaxrace.perception.settings import CALIBRATED_FIELDS, REAL_CAR
+
+
+def _resolve(path: str) -> Path:
+    p = Path(path)
+    if p.exists():
+        return p
+    alt = Path(__file__).resolve().parents[3] / "shared" / "reference" / "real_logs" / p.name
+    return alt if alt.exists() else p
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--log", default=None, help="UKF_logger CSV (name alone: looked up in "
+                    "../shared/reference/real_logs too)")
+    ap.add_argument("--episodes", type=int, default=None,
+                    help="score on this many simulated two-car runs instead of a log")
+    ap.add_argument("--track", default=None, help="--episodes: track name or map yaml")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="--episodes: random seed (default 0; 1000 with --calibrate)")
+    ap.add_argument("--rows", default=None, help="A:B, 1-based inclusive data rows to score")
+    ap.add_argument("--plot", default=None, help="write a PNG of estimate/sensors/truth")
+    ap.add_argument("--smoother", action="store_true", help="also score the offline RTS smoother")
+    ap.add_argument("--json", action="store_true", help="print the JSON summary as last line")
+    ap.add_argument("--warmup", type=float, default=1.0,
+                    help="--episodes: seconds after each track's first initialisation left out "
+                    "of the 10 Hz UKF score (as the real-log scoring skips its first second)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="--episodes: processes for the (numpy) filter pass")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="re-run the calibration on this log and print the chosen settings")
+    a = ap.parse_args(argv)
+    if (a.log is None) == (a.episodes is None):
+        ap.error("give exactly one of --log FILE.csv or --episodes N")
+    if a.episodes is not None:
+        return _episodes(ap, a)
+    if a.track is not None or a.seed is not None:
+        ap.error("--track and --seed go with --episodes")
+    try:
+        log = L.read_log(_resolve(a.log))
+    except ValueError as e:
+        ap.error(str(e))
+
+    if a.calibrate:
+        s, rep = L.calibrate(log, verbose=False)
+        print(f"calibrated on {Path(log.path).name}: hyperparameters {rep['hyperparameters']}, "
+              f"CV RMSE x {rep['cv_rmse'][0]:.4f} y {rep['cv_rmse'][1]:.4f} m")
+        for name in CALIBRATED_FIELDS:
+            print(f"    {name} = {getattr(s, name)!r}")
+        chosen = {k: getattr(s, k) for k in CALIBRATED_FIELDS}
+        diff = {k: (getattr(REAL_CAR, k), v) for k, v in chosen.items()
+                if (v != getattr(REAL_CAR, k) and not _close(v, getattr(REAL_CAR, k)))}
+        print("differs from settings.py defaults:" if diff else "matches settings.py defaults",
+              diff if diff else "")
+        if a.json:
+            print(json.dumps({"calibrated": chosen, "hyperparameters": rep["hyperparameters"],
+                              "cv_rmse": rep["cv_rmse"], "file": Path(log.path).name}))
+        return 0
+
+    try:
+        ev = L.evaluate_log(log, REAL_CAR, a.rows, smoother=a.smoother, skip_first_s=1.0)
+    except ValueError as e:
+        ap.error(str(e))
+    r = ev["rmse"]
+    print(f"{ev['file']}: {ev['rows']} scored rows" + (f" (rows {a.rows})" if a.rows else ""))
+    print("single sensors, paper method (no offsets), RMSE x / y [m]:")
+    for k in ("lidar", "depth", "yolo", "paper_ukf"):
+        print(f"  {k:10s} {r[k][0]:.4f} / {r[k][1]:.4f}")
+    print(f"this UKF (causal)      {r['ukf'][0]:.4f} / {r['ukf'][1]:.4f}   "
+          f"max error after 1 s {ev['max_error']:.3f} m, LiDAR rows gated out "
+          f"{ev['n_rejected_lidar']}")
+    if a.smoother:
+        print(f"RTS smoother (offline) {r['smoother'][0]:.4f} / {r['smoother'][1]:.4f}")
+    if a.plot:
+        L.plot_log(log, ev, a.plot, a.rows)
+        print(f"plot written to {a.plot}")
+    if a.json:
+        keys = ("lidar", "depth", "yolo", "ukf", "paper_ukf") + (("smoother",) if a.smoother
+                                                                   else ())
+        out = {"rmse": {k: [round(v, 6) for v in r[k]] for k in keys},
+               "rows": ev["rows"], "file": ev["file"]}
+        print(json.dumps(out))
+    return 0
+
+
+def _episodes(ap, a) -> int:
+    """The simulation study (--episodes)."""
+    if a.episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {a.episodes}")
+    if a.rows is not None or a.smoother:
+        ap.error("--rows and --smoother go with --log")
+    from jaxrace.perception import sim as S
+
+    t0 = time.time()
+    if a.calibrate:
+        seed = 1000 if a.seed is None else a.seed
+        s, fit = S.calibrate_sim_settings(a.episodes, a.track, seed=seed)
+        print(f"simulated sensor models fitted on {a.episodes} episodes (seed {seed}, "
+              f"{time.time() - t0:.0f} s):")
+        for k, v in fit.items():
+            print(f"    {k} = {v!r}")
+        if a.json:
+            print(json.dumps({"calibrated": {k: list(v) if isinstance(v, tuple) else v
+                                             for k, v in fit.items()},
+                              "episodes": a.episodes, "seed": seed}))
+        return 0
+    seed = 0 if a.seed is None else a.seed
+    track = a.track or S.default_track()
+    try:
+        summ, kept = S.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
+                                 workers=a.workers)
+    except (ValueError, OSError) as e:
+        ap.error(str(e))
+    dt = time.time() - t0
+    r, n = summ["rmse"], summ["n"]
+    print(f"{summ['episodes']} simulated episodes on {track} (seed {seed}, {dt:.0f} s; "
+          f"{summ['crashed']} ended early by a crash)")
+    print("RMSE x / y [m], ego frame (single sensors on their own measurements, "
+          f"UKF at 10 Hz from {summ['warmup_s']:g} s after acquisition):")
+    for k in ("lidar", "depth", "yolo", "ukf"):
+        raw = summ["rmse_raw"].get(k)
+        extra = f"   (raw r(cos, sin): {raw[0]:.4f} / {raw[1]:.4f})" if raw else ""
+        print(f"  {k:6s} {r[k][0]:.4f} / {r[k][1]:.4f}   n={n[k]}{extra}")
+    w = summ["ukf_with_warmup"]
+    print(f"  ukf incl. warm-up {w[0]:.4f} / {w[1]:.4f}   n={n['ukf'] + n['ukf_warmup']}")
+    w = summ["ukf_when_ok"]
+    print(f"  ukf when flagged ok {w[0]:.4f} / {w[1]:.4f}   ({summ['ok_share']:.3f} of outputs)")
+    print("paired, on each sensor's own samples (sensor | UKF right after that update):")
+    for k, v in summ["paired"].items():
+        print(f"  {k:6s} {v['sensor'][0]:.4f} / {v['sensor'][1]:.4f} | "
+              f"{v['ukf'][0]:.4f} / {v['ukf'][1]:.4f}   n={v['n']}")
+    print(f"track loss rate (10 Hz outputs > 0.5 m off) {summ['track_loss_rate']:.4f}, "
+          f"longest loss {summ['max_loss_s']:.1f} s; wrong-cluster share of used LiDAR updates "
+          f"{summ['wrong_cluster_share']:.4f}; mean acquisition {summ['acquisition_s']:.2f} s")
+    if a.plot:
+        S.plot_episode(kept[0], a.plot, f"simulated episode 0 (seed {seed}): estimate vs truth")
+        print(f"plot written to {a.plot}")
+    if a.json:
+        out = {"rmse": {k: [round(v, 6) for v in r[k]] for k in ("lidar", "depth", "yolo", "ukf")},
+               "track_loss_rate": round(summ["track_loss_rate"], 6),
+               "wrong_cluster_share": round(summ["wrong_cluster_share"], 6),
+               "episodes": summ["episodes"],
+               "rmse_raw": {k: [round(v, 6) for v in x] for k, x in summ["rmse_raw"].items()},
+               "ukf_with_warmup": [round(v, 6) for v in summ["ukf_with_warmup"]],
+               "ukf_when_ok": [round(v, 6) for v in summ["ukf_when_ok"]],
+               "ok_share": round(summ["ok_share"], 6),
+               "paired": {k: {"sensor": [round(x, 6) for x in v["sensor"]],
+                              "ukf": [round(x, 6) for x in v["ukf"]], "n": v["n"]}
+                          for k, v in summ["paired"].items()},
+               "warmup_s": summ["warmup_s"],
+               "max_loss_s": summ["max_loss_s"], "crashed": summ["crashed"], "n": n,
+               "seed": seed, "seconds": round(dt, 1)}
+        print(json.dumps(_finite(out)))
+    return 0
+
+
+def _finite(o):
+    """NaN/inf -> None so the JSON line is strict JSON."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def _close(a, b) -> bool:
+    try:
+        if isinstance(a, tuple):
+            return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+        return abs(float(a) - float(b)) <= 1e-5 * max(1.0, abs(float(b)))
+    except (TypeError, ValueError):
+        return False
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,136 @@
+"""Minimum-curvature raceline with speed profile from a map yaml or a centerline CSV.
+
+    python scripts/make_raceline.py MAP.yaml|CENTERLINE.csv --out RACELINE.csv \
+        [--v-max 8 --ax-max 8 --ay-max 10 --a-brake-max 8 --ax-speed-slope 0.5 --drag 0.02416 \
+         --exponent 1 --width 0.31 --margin 0.05 --spacing 0.25 --step 0.2 --kappa-max K \
+         --plot PNG --centerline-out CSV]
+
+Input: a map yaml uses the centerline CSV next to it (X_map.yaml -> X_centerline.csv) if there
+is one, else extracts the centerline from the map. A centerline CSV uses the map next to it
+(X_centerline.csv -> X_map.yaml) if there is one for the walls and the clearance, else its widths.
+The defaults of the limits reproduce the shipped f1tenth_racetracks speed profiles (see
+jaxrace.raceline.VehicleLimits; accelerations in m/s^2, --ax-max / --a-brake-max at standstill).
+The last line printed is one JSON object: lap_length_m, max_curvature, lap_time_s,
+min_wall_clearance_m (wall distance minus half the car width), solve_s (input read to CSV
+written), plus centerline_source, map, iterations, points.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from jaxrace.tracks.raceline import VehicleLimits
+
+_D = VehicleLimits()
+
+
+def _sibling(path: Path, own_suffix: str, other: str, other_ext: str) -> Path | None:
+    """``X{own_suffix}.ext`` -> ``X{other}{other_ext}`` (or ``X{other_ext}``) next to it, if
+    present."""
+    base = path.stem.removesuffix(own_suffix)
+    for cand in (path.parent / f"{base}{other}{other_ext}", path.parent / f"{base}{other_ext}"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def sibling_map(csv_path: Path) -> Path | None:
+    """X_centerline.csv -> X_map.yaml (or X.yaml) next to it, if present."""
+    return _sibling(csv_path, "_centerline", "_map", ".yaml")
+
+
+def sibling_centerline(yaml_path: Path) -> Path | None:
+    """X_map.yaml -> X_centerline.csv (or X.csv) next to it, if present."""
+    return _sibling(yaml_path, "_map", "_centerline", ".csv")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("input", type=Path, help="map yaml or centerline CSV")
+    ap.add_argument("--out", type=Path, required=True, help="raceline CSV to write")
+    ap.add_argument("--v-max", type=float, default=_D.v_max, help="top speed [m/s]")
+    ap.add_argument("--ax-max", type=float, default=_D.ax_max, help="drive accel at 0 m/s [m/s^2]")
+    ap.add_argument("--ay-max", type=float, default=_D.ay_max, help="lateral accel [m/s^2]")
+    ap.add_argument("--a-brake-max", type=float, default=_D.a_brake_max, help="braking at 0 m/s [m/s^2]")
+    ap.add_argument("--ax-speed-slope", type=float, default=_D.ax_speed_slope,
+                    help="longitudinal capacity loss per m/s [m/s^2 / (m/s)]")
+    ap.add_argument("--drag", type=float, default=_D.drag, help="drag decel coefficient [1/m] (a = drag v^2)")
+    ap.add_argument("--exponent", type=float, default=_D.exponent, help="friction shape, 1 diamond .. 2 ellipse")
+    ap.add_argument("--width", type=float, default=0.31, help="vehicle width [m]")
+    ap.add_argument("--margin", type=float, default=0.05, help="extra wall clearance [m]")
+    ap.add_argument("--spacing", type=float, default=0.25, help="optimisation point spacing [m]")
+    ap.add_argument("--step", type=float, default=0.2, help="output point spacing [m]")
+    ap.add_argument("--kappa-max", type=float, default=None, help="curvature bound [1/m]")
+    ap.add_argument("--smooth", type=float, default=0.3, help="centerline pre-smoothing sigma [m]")
+    ap.add_argument("--plot", type=Path, default=None, help="PNG preview to write")
+    ap.add_argument("--centerline-out", type=Path, default=None, help="also write the centerline used")
+    args = ap.parse_args(argv)
+
+    from jaxrace.tracks.centerline import CenterlineError, extract_centerline
+    from jaxrace.tracks.formats import (
+        CsvError,
+        read_centerline_csv,
+        write_centerline_csv,
+        write_raceline_csv,
+    )
+    from jaxrace.tracks.maps import MapError, load_map
+    from jaxrace.tracks.raceline import RacelineError, min_curvature_raceline, plot_raceline
+
+    t0 = time.perf_counter()
+    try:
+        limits = VehicleLimits(v_max=args.v_max, ay_max=args.ay_max, ax_max=args.ax_max,
+                               a_brake_max=args.a_brake_max, ax_speed_slope=args.ax_speed_slope,
+                               drag=args.drag, exponent=args.exponent)
+        inp = args.input
+        occ = None
+        if inp.suffix in (".yaml", ".yml"):
+            occ = load_map(inp)
+            map_path = inp
+            cl_csv = sibling_centerline(inp)
+            if cl_csv is not None:
+                centerline = read_centerline_csv(cl_csv)
+                source = str(cl_csv)
+            else:
+                centerline = extract_centerline(occ)
+                source = "extracted"
+        elif inp.suffix == ".csv":
+            centerline = read_centerline_csv(inp)
+            source = str(inp)
+            map_path = sibling_map(inp)
+            if map_path is not None:
+                occ = load_map(map_path)
+        else:
+            raise ValueError(f"input {inp} is neither a map yaml nor a centerline CSV")
+        res = min_curvature_raceline(centerline, occ, vehicle_width=args.width, margin=args.margin,
+                                     spacing=args.spacing, step=args.step, limits=limits,
+                                     kappa_max=args.kappa_max, smooth=args.smooth)
+        head = [f"jaxrace minimum-curvature raceline from {source}",
+                (f"limits v_max {limits.v_max} ay_max {limits.ay_max} ax_max {limits.ax_max} "
+                 f"a_brake_max {limits.a_brake_max} ax_speed_slope {limits.ax_speed_slope} "
+                 f"drag {limits.drag} exponent {limits.exponent}; width {args.width} margin {args.margin}")]
+        write_raceline_csv(args.out, res.raceline, header_lines=head)
+        if args.centerline_out is not None:
+            write_centerline_csv(args.centerline_out, centerline)
+        solve_s = time.perf_counter() - t0
+        if args.plot is not None:
+            plot_raceline(args.plot, res.raceline, occ, centerline,
+                          title=f"{inp.stem}: lap {res.lap_time_s:.2f} s, {res.length_m:.1f} m")
+    except (MapError, CsvError, CenterlineError, RacelineError, ValueError) as e:
+        print(f"make_raceline: error: {e}", file=sys.stderr)
+        return 2
+    out = res.summary()
+    out.update(solve_s=round(solve_s, 3), optimise_s=round(res.solve_s, 3), centerline_source=source,
+               map=str(map_path) if map_path is not None else None, points=len(res.raceline),
+               raceline_csv=str(args.out))
+    print(f"raceline: {res.length_m:.2f} m, lap {res.lap_time_s:.3f} s, max kappa {res.max_curvature:.3f} 1/m, "
+          f"clearance {res.min_wall_clearance_m:.3f} m, {res.iterations} QP iterations")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Evaluation: the one evaluator (episodes, metrics, report) and plots."""

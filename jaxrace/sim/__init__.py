@@ -1,0 +1,1 @@
+"""The simulator core in pure JAX: vehicle params, dynamics, LiDAR, collisions."""

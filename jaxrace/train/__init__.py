@@ -1,0 +1,1 @@
+"""Training: config, networks, policy, PPO, checkpoints, sweeps, export."""
