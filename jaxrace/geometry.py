@@ -50,6 +50,16 @@ def rotation(yaw, xp=None):
     return xp.stack([xp.stack([c, -s], axis=-1), xp.stack([s, c], axis=-1)], axis=-2)
 
 
+def rotate(xy, angle, xp=None):
+    """Vectors ``xy`` (..., 2) rotated by ``angle`` (rad, counter-clockwise): R(angle) xy.
+
+    A body-frame velocity to world is rotate(v, yaw); world to body is rotate(v, -yaw).
+    """
+    xp = _xp(xp, xy, angle)
+    c, s = xp.cos(angle), xp.sin(angle)
+    return xp.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+
 def to_local(xy, pose, xp=None):
     """World points ``xy`` (..., 2) -> frame of ``pose`` (..., 3) [x, y, ψ]: R(-ψ)(xy - p).
 

@@ -25,6 +25,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxrace.geometry import wrap_angle
@@ -35,6 +36,7 @@ from jaxrace.sim.collision import footprint_points, pairwise_collisions, wall_co
 from jaxrace.sim.dynamics import CarState
 from jaxrace.sim.params import VehicleParams
 from jaxrace.tracks.registry import TrackSet
+from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
 __all__ = [
     "REWARD_TERMS",
@@ -171,7 +173,10 @@ class RaceEnv:
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
-        self._points = jnp.asarray(footprint_points(0.58, 0.31, config.collision_spacing))
+        # the outline for the default body, in units of (length, width): scaled per car at run
+        # time, so a randomised or swept body size moves the walls it touches
+        unit = footprint_points(CAR_LENGTH, CAR_WIDTH, config.collision_spacing)
+        self._unit_points = jnp.asarray(unit / np.array([CAR_LENGTH, CAR_WIDTH], np.float32))
 
     @property
     def num_agents(self) -> int:
@@ -191,27 +196,61 @@ class RaceEnv:
         return params
 
     def check_params(self, params: EnvParams) -> None:
-        """Host-side sanity checks of concrete params (raises ValueError naming the problem)."""
-        import numpy as np
+        """Host-side checks of concrete params (raises ValueError naming the field).
 
-        def nonzero(x):
+        Every way of making params (`default_params`, `params.replace(...)` then a call here, the
+        trainer, the adapters) goes through this one path; traced values are skipped.
+        """
+        if not isinstance(params, EnvParams):
+            raise TypeError(f"params must be EnvParams, got {type(params).__name__}")
+
+        def concrete(x):
             try:
-                return bool(np.any(np.asarray(x) != 0))
-            except jax.errors.ConcretizationTypeError:  # traced values cannot be checked here
-                return False
+                return np.asarray(x, dtype=np.float64)
+            except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError,
+                    TypeError):
+                return None
 
+        try:
+            params.vehicle.validate()
+        except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+            pass
+        for name, lo, strict in (("dt", 0.0, True), ("max_time", 0.0, True),
+                                 ("steer_max", 0.0, True), ("speed_min", 0.0, False),
+                                 ("speed_max", 0.0, True), ("overtake_gap", 0.0, True),
+                                 ("start_swap_prob", 0.0, False), ("start_lateral", 0.0, False),
+                                 ("start_heading", 0.0, False), ("lidar_noise_std", 0.0, False)):
+            v = concrete(getattr(params, name))
+            if v is None:
+                continue
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"EnvParams.{name} must be finite, got {v}")
+            if np.any(v <= lo) if strict else np.any(v < lo):
+                raise ValueError(f"EnvParams.{name} must be {'>' if strict else '>='} {lo}, got {v}")
+        lo_hi = [concrete(params.speed_min), concrete(params.speed_max)]
+        if all(x is not None for x in lo_hi) and np.any(lo_hi[1] <= lo_hi[0]):
+            raise ValueError("EnvParams.speed_max must be greater than speed_min")
+        gap = concrete(params.start_gap)
+        if gap is not None and (np.any(gap < 0) or np.any(gap[..., 1] < gap[..., 0])):
+            raise ValueError(f"EnvParams.start_gap must be a range (lo, hi) with 0 <= lo <= hi, "
+                             f"got {gap}")
         r = params.randomization
         noise = [params.lidar_noise_std, r.lidar_noise_std, r.lidar_dropout, r.odom_noise_std]
-        if not self.config.sensor_noise and any(nonzero(x) for x in noise):
+        if not self.config.sensor_noise and any(
+                (c := concrete(x)) is not None and np.any(c != 0) for x in noise):
             raise ValueError("sensor noise/dropout is set in EnvParams but EnvConfig.sensor_noise "
                              "is False, so it would be ignored: use EnvConfig(sensor_noise=True)")
-        try:
-            if np.any(np.asarray(params.speed_max) <= np.asarray(params.speed_min)):
-                raise ValueError("speed_max must be greater than speed_min")
-            if np.any(np.asarray(params.max_time) <= 0) or np.any(np.asarray(params.dt) <= 0):
-                raise ValueError("max_time and dt must be positive")
-        except TypeError:
-            pass
+
+    def check_actions(self, actions) -> jax.Array:
+        """`actions` as a float array of shape (num_agents, 2); ValueError naming the problem."""
+        actions = jnp.asarray(actions)
+        want = (self.num_agents, 2)
+        if actions.shape != want:
+            raise ValueError(f"actions must have shape {want} ([steer, speed] in [-1, 1] per car), "
+                             f"got {actions.shape}")
+        if not jnp.issubdtype(actions.dtype, jnp.floating):
+            raise ValueError(f"actions must be floating point, got dtype {actions.dtype}")
+        return actions
 
     # ------------------------------------------------------------------ reset
 
@@ -336,9 +375,7 @@ class RaceEnv:
         else:
             scans = jax.vmap(lambda i: one_scan(i, None))(jnp.arange(a))
         obs_scan = scans if cfg.scan_mode == "obs" else scans[:, :: OL.BEAM_STRIDE]
-        x = state.cars.x
-        beta, vel = x[:, dynamics.ISLIP], x[:, dynamics.IV]
-        body_vel = jnp.stack([vel * jnp.cos(beta), vel * jnp.sin(beta), x[:, dynamics.IYAW_RATE]], -1)
+        body_vel = state.cars.body_velocity
         noisy_vel = body_vel
         if noisy:
             noisy_vel = body_vel + state.odom_noise * jax.random.normal(k_odom, body_vel.shape)
@@ -360,10 +397,12 @@ class RaceEnv:
     # ------------------------------------------------------------------ step
 
     def step(self, key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams):
-        """One control step of all cars: (obs, state, rewards (A,), done (), info)."""
+        """One control step of all cars with next-step auto-reset: (obs, state, rewards (A,),
+        done (), info). The thin shell around `step_env`."""
+        actions = self.check_actions(actions)
         k_reset, k_obs = jax.random.split(key)
         fresh = self._reset_state(k_reset, params)
-        stepped, rewards, terms, info = self._physics(state, actions, params)
+        stepped, rewards, terms, info = self.step_env(state, actions, params)
         was_done = state.done
         new = jax.tree.map(lambda r, s: jnp.where(was_done, r, s), fresh, stepped)
         obs, scans = self._observe(k_obs, new, params)
@@ -394,35 +433,17 @@ class RaceEnv:
             info["scan"] = scans
         return obs, new, rewards, done, info
 
-    def _physics(self, state: EnvState, actions, params: EnvParams):
-        cfg = self.config
-        a = self.num_agents
-        ts = params.tracks
+    def step_env(self, state: EnvState, actions, params: EnvParams):
+        """The pure core of a step (no reset, no observation): (state, rewards, terms, info)."""
         cmd, n_bad = self.map_action(actions, params)
-        step_fn = lambda c, u, p: dynamics.multi_step(
-            c, u, p, params.dt, cfg.substeps, cfg.integrator, cfg.model)
-        cars = jax.vmap(step_fn)(state.cars, cmd, state.vehicle)
-        pose = cars.pose
-        line = ts.line_xy[state.track_id]
-        length = ts.length[state.track_id]
-        s, lat, idx = project(jnp, line, length, pose[:, :2], state.idx, cfg.projection_window)
-        ds = wrap_angle((s - state.s) / length * 2 * jnp.pi) / (2 * jnp.pi) * length
-        race_pos = state.race_pos + ds
-        control_dt = params.dt * cfg.substeps
-        time = state.time + control_dt
-        laps_now = jnp.floor((race_pos - state.start_pos) / length).astype(jnp.int32)
-        new_lap = laps_now > state.laps
-        last_lap = jnp.where(new_lap, time - state.lap_start_t, state.last_lap_time)
-        lap_start = jnp.where(new_lap, time, state.lap_start_t)
-        laps = jnp.maximum(laps_now, state.laps)
-        wall = jax.vmap(lambda p: wall_collision(ts, state.track_id, p, self._points))(pose)
-        car_hit = pairwise_collisions(pose, 0.58, 0.31)
+        cars = self._drive(state, cmd, params)
+        s, lat, idx, ds, race_pos = self._progress(state, cars, params)
+        time = state.time + params.dt * self.config.substeps
+        laps, lap_start, last_lap, new_lap = self._laps(state, race_pos, time, params)
+        wall, car_hit = self._contacts(state, cars, params)
         crashed = wall | car_hit
         gaps = self._gaps(race_pos)
-        h = 0.5 * 0.58
-        lead = jnp.where(-gaps > h, True, jnp.where(-gaps < -h, False, state.lead))
-        overtakes = state.overtakes + (lead & ~state.lead).astype(jnp.int32)
-        steps = state.steps + 1
+        lead, overtakes = self._positions(state, gaps)
         timeout = time >= params.max_time - 1e-6
         done = jnp.any(crashed) | timeout
         terms = self._reward_terms(cars, cmd, state, ds, lat, gaps, crashed, s, params)
@@ -430,17 +451,60 @@ class RaceEnv:
         rewards = sum(getattr(w, k) * terms[k] for k in REWARD_TERMS)
         new = state.replace(cars=cars, s=s, idx=idx, lat=lat, race_pos=race_pos, laps=laps,
                             lap_start_t=lap_start, last_lap_time=last_lap, lead=lead,
-                            overtakes=overtakes, prev_action=cmd, time=time, steps=steps,
-                            done=done)
+                            overtakes=overtakes, prev_action=cmd, time=time,
+                            steps=state.steps + 1, done=done)
+        a = self.num_agents
         info = {"crashed": crashed, "wall_collision": wall, "car_collision": car_hit,
-                "bad_actions": jnp.broadcast_to(n_bad, (a,)), "timeout": jnp.broadcast_to(timeout, (a,)),
-                "new_lap": new_lap}
+                "bad_actions": jnp.broadcast_to(n_bad, (a,)),
+                "timeout": jnp.broadcast_to(timeout, (a,)), "new_lap": new_lap}
         return new, rewards, terms, info
+
+    def _drive(self, state: EnvState, cmd, params: EnvParams) -> CarState:
+        """Advance every car's dynamics by one control period (substeps physics steps)."""
+        cfg = self.config
+        step_fn = lambda c, u, p: dynamics.multi_step(
+            c, u, p, params.dt, cfg.substeps, cfg.integrator, cfg.model)
+        return jax.vmap(step_fn)(state.cars, cmd, state.vehicle)
+
+    def _progress(self, state: EnvState, cars: CarState, params: EnvParams):
+        """Projection onto the raceline: (s, lat, idx, ds this step, unwrapped race position)."""
+        ts = params.tracks
+        line = ts.line_xy[state.track_id]
+        length = ts.length[state.track_id]
+        s, lat, idx = project(jnp, line, length, cars.pose[:, :2], state.idx,
+                              self.config.projection_window)
+        ds = wrap_angle((s - state.s) / length * 2 * jnp.pi) / (2 * jnp.pi) * length
+        return s, lat, idx, ds, state.race_pos + ds
+
+    def _laps(self, state: EnvState, race_pos, time, params: EnvParams):
+        """(laps, lap start time, last lap time, new-lap flags) from the race positions."""
+        length = params.tracks.length[state.track_id]
+        laps_now = jnp.floor((race_pos - state.start_pos) / length).astype(jnp.int32)
+        new_lap = laps_now > state.laps
+        last_lap = jnp.where(new_lap, time - state.lap_start_t, state.last_lap_time)
+        lap_start = jnp.where(new_lap, time, state.lap_start_t)
+        return jnp.maximum(laps_now, state.laps), lap_start, last_lap, new_lap
+
+    def _contacts(self, state: EnvState, cars: CarState, params: EnvParams):
+        """(wall, car) collision flags (A,), each car with its own body size."""
+        v = state.vehicle
+        size = jnp.stack([v.length, v.width], -1)  # (A, 2)
+        pose = cars.pose
+        wall = jax.vmap(lambda p, sz: wall_collision(
+            params.tracks, state.track_id, p, self._unit_points * sz))(pose, size)
+        car_hit = pairwise_collisions(pose, v.length, v.width)
+        return wall, car_hit
+
+    def _positions(self, state: EnvState, gaps):
+        """Who leads (with a half-car-length hysteresis) and the overtakes counted this step."""
+        h = 0.5 * state.vehicle.length
+        lead = jnp.where(-gaps > h, True, jnp.where(-gaps < -h, False, state.lead))
+        return lead, state.overtakes + (lead & ~state.lead).astype(jnp.int32)
 
     def _reward_terms(self, cars, cmd, state, ds, lat, gaps, crashed, s, params):
         """The seven terms, each (A,) and unweighted."""
         x = cars.x
-        v_fwd = x[:, dynamics.IV] * jnp.cos(x[:, dynamics.ISLIP])
+        v_fwd = cars.body_velocity[:, 0]
         control_dt = params.dt * self.config.substeps
         ts = params.tracks
         line = ts.line_xy[state.track_id]

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxrace.observation import layout as OL
+from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
 __all__ = [
     "make_replay",
@@ -33,7 +34,6 @@ __all__ = [
     "plot_trajectory",
 ]
 
-CAR_LENGTH, CAR_WIDTH = 0.58, 0.31  # m
 COLORS = ("tab:blue", "tab:red")
 
 

@@ -2,7 +2,7 @@
 
 Every function takes the array namespace `xp` (numpy on the car, jax.numpy in the env) and
 uses only calls both provide, so the car module and the trainer build the very same vector
-(layout and scales in `jaxrace.obs_layout`). Nothing here imports JAX.
+(layout and scales in `jaxrace.observation.layout`). Nothing here imports JAX.
 
 The raceline is given as `line_xy` (N, 2) points evenly spaced by ds = length / N (m).
 """
@@ -11,13 +11,10 @@ from __future__ import annotations
 
 import math
 
+from jaxrace.geometry import rotate, to_local, wrap_angle
 from jaxrace.observation import layout as L
 
 __all__ = ["build_observation", "clean_scan", "line_heading_at", "line_points_at", "project"]
-
-
-def _wrap(a):
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def project(xp, line_xy, length, xy, center=None, window: int | None = None):
@@ -92,11 +89,6 @@ def clean_scan(xp, ranges, clip: float = L.RANGE_CLIP):
     return xp.clip(xp.where(bad, clip, ranges), 0.0, clip)
 
 
-def _local(xp, dxy, yaw):
-    c, s = xp.cos(yaw), xp.sin(yaw)
-    return xp.stack([c * dxy[..., 0] + s * dxy[..., 1], -s * dxy[..., 0] + c * dxy[..., 1]], -1)
-
-
 def build_observation(
     xp,
     scan,
@@ -113,7 +105,7 @@ def build_observation(
     race_gap,
     prev_action,
 ):
-    """The (162,) observation of one car (layout in `jaxrace.obs_layout`).
+    """The (162,) observation of one car (layout in `jaxrace.observation.layout`).
 
     scan: (108,) ranges (m) of the observation's beams (raw: inf/NaN/0 allowed).
     ego_pose, opp_pose: [x, y, yaw] world (m, m, rad). ego_vel, opp_vel: [vx, vy, yaw rate] in
@@ -126,20 +118,19 @@ def build_observation(
     r = clean_scan(xp, scan) / L.RANGE_CLIP
     ego_v = xp.stack([ego_vel[0] / L.VEL_SCALE, ego_vel[1] / L.VEL_SCALE,
                       ego_vel[2] / L.YAW_RATE_SCALE])
-    head_err = _wrap(yaw - line_heading_at(xp, line_xy, length, s_ego))
+    head_err = wrap_angle(yaw - line_heading_at(xp, line_xy, length, s_ego))
     err = xp.stack([lat_ego / L.LAT_ERR_SCALE, head_err / math.pi])
-    rel = _local(xp, opp_pose[:2] - ego_pose[:2], yaw)
-    dyaw = _wrap(opp_pose[2] - yaw)
+    rel = to_local(opp_pose[:2], ego_pose, xp)
+    dyaw = wrap_angle(opp_pose[2] - yaw)
     opp_p = xp.stack([rel[0] / L.POS_SCALE, rel[1] / L.POS_SCALE, dyaw / math.pi])
     # opponent body velocity -> world -> ego frame, minus the ego's own body velocity
-    co, so = xp.cos(opp_pose[2]), xp.sin(opp_pose[2])
-    v_world = xp.stack([co * opp_vel[0] - so * opp_vel[1], so * opp_vel[0] + co * opp_vel[1]])
-    v_rel = _local(xp, v_world, yaw) - ego_vel[:2]
+    v_world = rotate(opp_vel[:2], opp_pose[2], xp)
+    v_rel = rotate(v_world, -yaw, xp) - ego_vel[:2]
     opp_v = xp.stack([v_rel[0] / L.VEL_SCALE, v_rel[1] / L.VEL_SCALE,
                       (opp_vel[2] - ego_vel[2]) / L.YAW_RATE_SCALE])
     ks = xp.arange(1, L.NUM_WAYPOINTS + 1) * L.WAYPOINT_SPACING
-    wp_ego = _local(xp, line_points_at(xp, line_xy, length, s_ego + ks) - ego_pose[:2], yaw)
-    wp_opp = _local(xp, line_points_at(xp, line_xy, length, s_opp + ks) - ego_pose[:2], yaw)
+    wp_ego = to_local(line_points_at(xp, line_xy, length, s_ego + ks), ego_pose, xp)
+    wp_opp = to_local(line_points_at(xp, line_xy, length, s_opp + ks), ego_pose, xp)
     prev = xp.stack([prev_action[0] / L.STEER_SCALE, prev_action[1] / L.SPEED_SCALE])
     gap = xp.clip(race_gap / L.GAP_SCALE, -L.GAP_CLIP, L.GAP_CLIP)
     m = opp_present

@@ -49,9 +49,15 @@ def wall_collision(ts: TrackSet, track_id: jax.Array, pose: jax.Array, points: j
     return jnp.any(distance_at(ts, track_id, world) <= 0.0)
 
 
-def boxes_overlap(pose_a: jax.Array, pose_b: jax.Array, length, width) -> jax.Array:
-    """Separating-axis test for two equal oriented boxes; True when they overlap."""
-    ca, cb = corners(pose_a, length, width), corners(pose_b, length, width)
+def boxes_overlap(pose_a: jax.Array, pose_b: jax.Array, length, width, length_b=None,
+                  width_b=None) -> jax.Array:
+    """Separating-axis test of two oriented boxes (m); True when they overlap.
+
+    Box b has box a's size unless `length_b` / `width_b` are given.
+    """
+    length_b = length if length_b is None else length_b
+    width_b = width if width_b is None else width_b
+    ca, cb = corners(pose_a, length, width), corners(pose_b, length_b, width_b)
     axes = jnp.stack([
         jnp.stack([jnp.cos(pose_a[2]), jnp.sin(pose_a[2])]),
         jnp.stack([-jnp.sin(pose_a[2]), jnp.cos(pose_a[2])]),
@@ -64,9 +70,13 @@ def boxes_overlap(pose_a: jax.Array, pose_b: jax.Array, length, width) -> jax.Ar
 
 
 def pairwise_collisions(poses: jax.Array, length, width) -> jax.Array:
-    """(A,) True for each car overlapping any other car; poses (A, 3)."""
+    """(A,) True for each car overlapping any other car; poses (A, 3), sizes scalar or (A,)."""
     a = poses.shape[0]
     if a < 2:
         return jnp.zeros((a,), bool)
-    hit = jax.vmap(lambda p: jax.vmap(lambda q: boxes_overlap(p, q, length, width))(poses))(poses)
+    lengths = jnp.broadcast_to(jnp.asarray(length, poses.dtype), (a,))
+    widths = jnp.broadcast_to(jnp.asarray(width, poses.dtype), (a,))
+    pair = lambda p, l, w: jax.vmap(lambda q, lq, wq: boxes_overlap(p, q, l, w, lq, wq))(
+        poses, lengths, widths)
+    hit = jax.vmap(pair)(poses, lengths, widths)
     return jnp.any(hit & ~jnp.eye(a, dtype=bool), axis=1)

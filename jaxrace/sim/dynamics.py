@@ -62,6 +62,12 @@ class CarState:
         """(..., 3) [x, y, ψ]."""
         return jnp.stack([self.x[..., IX], self.x[..., IY], self.x[..., IYAW]], axis=-1)
 
+    @property
+    def body_velocity(self) -> jax.Array:
+        """(..., 3) [vx, vy, ψ̇] in the car's own frame (m/s, m/s, rad/s), as an Odometry twist."""
+        v, beta = self.x[..., IV], self.x[..., ISLIP]
+        return jnp.stack([v * jnp.cos(beta), v * jnp.sin(beta), self.x[..., IYAW_RATE]], axis=-1)
+
 
 def reset_state(pose, delay_steps=DEFAULT_DELAY_STEPS, buffer_size: int = DEFAULT_BUFFER_SIZE,
                 dtype=None) -> CarState:

@@ -10,7 +10,7 @@ running (up to a fixed share, gathered into a static-size buffer) get `refine_it
 different cells than f1tenth_gym and lowered parity, so it is not used.)
 
 Matches f1tenth_gym's scan: beams evenly over [-fov/2, +fov/2] (increment fov/(n-1)), nearest-cell
-lookups, ranges clipped to max_range, other cars as 0.58 m x 0.31 m boxes intersected exactly.
+lookups, ranges clipped to max_range, other cars as boxes (default 0.58 m x 0.31 m, jaxrace.vehicle) intersected exactly.
 `angle_table=2000` reproduces f1tenth_gym's quantised beam directions (parity mode only).
 """
 
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace.tracks.registry import TrackSet
+from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
 __all__ = ["LidarSpec", "beam_angles", "box_ranges", "march", "scan", "scan_poses"]
 
@@ -163,8 +164,8 @@ def scan(
     spec: LidarSpec,
     others: jax.Array | None = None,
     others_valid: jax.Array | None = None,
-    car_length: float | jax.Array = 0.58,
-    car_width: float | jax.Array = 0.31,
+    car_length: float | jax.Array = CAR_LENGTH,
+    car_width: float | jax.Array = CAR_WIDTH,
     max_range: float | jax.Array | None = None,
     offset: float | jax.Array = 0.0,
     noise_std: float | jax.Array = 0.0,
