@@ -1,4 +1,4 @@
-"""Latency and parity of the car module (jaxrace.inference) against the JAX policy and env.
+"""Latency and parity of the car module (jaxrace.car) against the JAX policy and env.
 
     python scripts/bench_inference.py policy.npz --json [--track NAME] [--envs 20 --steps 500]
 
@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from jaxrace.car.runtime import ObservationBuilder, Policy
+from jaxrace.car import ObservationBuilder, Policy
 from jaxrace.observation import layout as OL
 
 

@@ -2,7 +2,7 @@
 
     python scripts/car_loop.py policy.npz [--track NAME] [--time 30] [--opponent pursuit|none]
 
-The ego car (car 0) is driven by `jaxrace.inference.Driver`: each control step it gets what a
+The ego car (car 0) is driven by `jaxrace.car.Driver`: each control step it gets what a
 car has -- the simulated raw 1080-beam scan (EnvConfig(scan_mode="full"), info["scan"]), its
 odometry (pose, body-frame velocities) and the opponent's pose / body velocity as the
 "estimate" -- and returns (steer rad, speed m/s), sent to the env as the normalised action. The
@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from jaxrace.car.runtime import Driver, ObservationBuilder, Policy
+from jaxrace.car import Driver, ObservationBuilder, Policy
 
 
 def body_vel(x: np.ndarray) -> np.ndarray:

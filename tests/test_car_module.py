@@ -1,4 +1,4 @@
-"""The car module (jaxrace.inference): numpy-only import, parity with the JAX env and policy,
+"""The car module (jaxrace.car): numpy-only import, parity with the JAX env and policy,
 projection / race gap, error cases and command clipping."""
 
 from __future__ import annotations
@@ -12,13 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxrace.car.runtime import (
-    FAST_NP,
-    Driver,
-    ObservationBuilder,
-    Policy,
-    scan_angles_ok,
-)
+from jaxrace.car import Driver, ObservationBuilder, Policy
+from jaxrace.car.observation import FAST_NP, scan_angles_ok
 from jaxrace.observation import layout as OL
 from jaxrace.observation.builder import build_observation, project
 
@@ -115,7 +110,7 @@ def test_loads_and_acts_without_jax(policy_setup, ring_yaml, tmp_path):
         for m in ("jax", "jaxlib", "flax", "optax", "scipy"):
             sys.modules[m] = None  # any import of these now fails
         import numpy as np
-        from jaxrace.car.runtime import Driver, ObservationBuilder, Policy
+        from jaxrace.car import Driver, ObservationBuilder, Policy
         p = Policy.load({str(path)!r})
         scan = np.full(1080, 4.0); scan[::7] = np.inf; scan[3] = np.nan; scan[5] = 0.0
         for b in (None, ObservationBuilder.from_raceline_csv({str(csv)!r})):
@@ -311,21 +306,8 @@ def test_no_opponent_zeroes_its_slots(ring):
 
 
 def test_raceline_csv_resampling_matches_track(ring, ring_yaml):
-    from jaxrace.tracks.formats import read_raceline_csv
-    from jaxrace.tracks.registry import resample_closed
-
+    """A raceline CSV read on the car gives the env's line (both via curves.resample_closed)."""
     ts, data = ring
-    race = read_raceline_csv(ring_yaml.parent / "ring_raceline.csv")
-    pts, length = resample_closed(race[:, 1:3], 1024)
-    ref, ref_len, _ = resample_closed(race[:, 1:3], 1024)
-    assert length == pytest.approx(ref_len, abs=1e-9)
-    assert np.abs(pts - ref).max() < 1e-9
-    # a non-circular loop too
-    th = np.linspace(0, 2 * np.pi, 57, endpoint=False)
-    xy = np.stack([10 * np.cos(th) + np.cos(3 * th), 4 * np.sin(th)], 1)
-    a, la = resample_closed(xy, 300)
-    b, lb, _ = resample_closed(xy, 300)
-    assert la == pytest.approx(lb, abs=1e-9) and np.abs(a - b).max() < 1e-9
     bld = ObservationBuilder.from_raceline_csv(ring_yaml.parent / "ring_raceline.csv")
     assert np.abs(bld.line_xy - data[0].line[:, 1:3]).max() < 1e-5
     assert float(bld.length) == pytest.approx(data[0].length, abs=1e-5)

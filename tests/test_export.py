@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrace.car.runtime import FORMAT_VERSION, Policy, PolicyFormatError
+from jaxrace.car.policy import FORMAT_VERSION, Policy, PolicyFormatError
 from jaxrace.observation import layout as OL
 from jaxrace.train.config import Config
 from jaxrace.train.export import (

@@ -1,4 +1,15 @@
-"""The numpy-only car runtime: policy file loader, observation builder, driver."""
-from jaxrace.car.runtime import Driver, ObservationBuilder, Policy, PolicyFormatError
+"""The numpy-only car runtime: policy file, observation builder, driver, safety controller.
 
-__all__ = ["Driver", "ObservationBuilder", "Policy", "PolicyFormatError"]
+    from jaxrace.car import Driver, Policy
+    driver = Driver(Policy.load("policy.npz"))
+    steer, speed = driver.step(ranges, ego_pose, ego_vel)        # rad, m/s
+
+Modules: `policy` (the exported file and its numpy forward), `observation` (the env's
+observation from raw measurements, sensor-fault checks), `driver` (policy + builder). Imports
+numpy and the numpy-only jaxrace modules only; runs on Python 3.8-3.12.
+"""
+from jaxrace.car.driver import Driver
+from jaxrace.car.observation import ObservationBuilder, SensorFault
+from jaxrace.car.policy import Policy, PolicyFormatError
+
+__all__ = ["Driver", "ObservationBuilder", "Policy", "PolicyFormatError", "SensorFault"]

@@ -95,7 +95,7 @@ def _pursuit_units(p: dict, cfg, speed: float) -> None:
 
 def verify(path: Path, inputs: dict, n: int = 1000) -> float:
     """Max |numpy mean action - trainer's JAX mean action| over n random observations."""
-    from jaxrace.car.runtime import Policy
+    from jaxrace.car import Policy
     from jaxrace.train.export import jax_reference_policy
 
     pol = Policy.load(path)

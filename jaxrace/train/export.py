@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from jaxrace import __version__
-from jaxrace.car.runtime import FORMAT_NAME, FORMAT_VERSION, Policy
+from jaxrace.car.policy import FORMAT_NAME, FORMAT_VERSION, Policy
 from jaxrace.observation import layout as OL
 
 __all__ = [
