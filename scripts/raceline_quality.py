@@ -28,15 +28,11 @@ TRACKS = ["Catalunya", "IMS", "Melbourne", "Monza", "Oschersleben", "Silverstone
 
 
 def main(argv=None) -> int:
+    from jaxrace.curves import lap_time
     from jaxrace.tracks.formats import read_centerline_csv, read_raceline_csv
     from jaxrace.tracks.maps import load_map
-    from jaxrace.tracks.raceline import (
-        CAR_WIDTH,
-        lap_time,
-        min_curvature_raceline,
-        velocity_profile,
-        wall_clearance,
-    )
+    from jaxrace.tracks.raceline import min_curvature_raceline, velocity_profile, wall_clearance
+    from jaxrace.vehicle import CAR_WIDTH
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shared", type=Path, default=Path(os.environ.get("JAXRACE_SHARED", REPO.parent / "shared")))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from jaxrace.tracks.centerline import CenterlineError, _signed_area, extract_centerline, loop_length
+from jaxrace.curves import loop_length, signed_area
+from jaxrace.tracks.centerline import CenterlineError, extract_centerline
 from jaxrace.tracks.formats import read_centerline_csv
 from jaxrace.tracks.generator import rasterise_track
 from jaxrace.tracks.maps import OccupancyMap, load_map
@@ -29,10 +30,10 @@ def test_ring_loop_length_widths_direction():
     r = np.hypot(c[:, 0], c[:, 1])
     assert np.all(np.abs(r - 4.0) < 0.05)
     assert np.all(np.abs(c[:, 2] - 0.8) < 0.06) and np.all(np.abs(c[:, 3] - 0.8) < 0.06)
-    assert _signed_area(c[:, :2]) > 0  # counter-clockwise by default
+    assert signed_area(c[:, :2]) > 0  # counter-clockwise by default
     assert np.all(m.is_free(c[:, :2]))
     cw = extract_centerline(m, direction="cw")
-    assert _signed_area(cw[:, :2]) < 0
+    assert signed_area(cw[:, :2]) < 0
     with pytest.raises(CenterlineError):
         extract_centerline(m, direction="up")
 

@@ -9,20 +9,20 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
+from jaxrace.curves import lap_time
 from jaxrace.tracks.formats import CsvError, read_centerline_csv, read_raceline_csv
 from jaxrace.tracks.generator import rasterise_track, stadium_centerline
 from jaxrace.tracks.maps import OccupancyMap
 from jaxrace.tracks.raceline import (
-    CAR_WIDTH,
     RACETRACKS_LIMITS,
     RacelineError,
     VehicleLimits,
     _spline_matrices,
-    lap_time,
     min_curvature_raceline,
     velocity_profile,
     wall_clearance,
 )
+from jaxrace.vehicle import CAR_WIDTH
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxrace.curves import loop_length
 from jaxrace.tracks.formats import read_centerline_csv, read_raceline_csv
 from jaxrace.tracks.generator import (
     TrackGenError,
@@ -19,7 +20,8 @@ from jaxrace.tracks.generator import (
     turning_radius,
 )
 from jaxrace.tracks.maps import load_map
-from jaxrace.tracks.raceline import CAR_WIDTH, RACETRACKS_LIMITS, wall_clearance
+from jaxrace.tracks.raceline import RACETRACKS_LIMITS, wall_clearance
+from jaxrace.vehicle import CAR_WIDTH
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = ["default", "narrow", "lab_loop", "varying"]
@@ -129,8 +131,6 @@ def test_shipped_set_sizes_and_readme():
     for name in SHIPPED:
         assert f"| {name} |" in readme
     lens = {n: read_centerline_csv(REPO / "jaxrace" / "tracks" / "data" / n / f"{n}_centerline.csv") for n in SHIPPED}
-    from jaxrace.tracks.centerline import loop_length
-
     assert 60 <= loop_length(lens["default"]) <= 120
     assert np.allclose(lens["default"][:, 2:].sum(axis=1), 2.2)
     assert np.allclose(lens["narrow"][:, 2:].sum(axis=1), 1.2)

@@ -29,29 +29,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxrace.curves import loop_length, resample_polyline, right_normals, signed_area
+
 from .maps import OccupancyMap
 
-__all__ = ["CenterlineError", "extract_centerline", "loop_length", "resample_loop"]
+__all__ = ["CenterlineError", "extract_centerline"]
 
 
 class CenterlineError(ValueError):
     """No closed track loop can be found in the map (or the input is unusable)."""
-
-
-def loop_length(xy: np.ndarray) -> float:
-    """Length [m] of a closed polyline (N, 2), the closing segment included."""
-    xy = np.asarray(xy, dtype=np.float64)[:, :2]
-    return float(np.sum(np.hypot(*np.diff(np.vstack([xy, xy[:1]]), axis=0).T)))
-
-
-def resample_loop(xy: np.ndarray, spacing: float) -> np.ndarray:
-    """Closed polyline (N, 2) -> points at equal arc length ~spacing [m] (linear interpolation)."""
-    xy = np.asarray(xy, dtype=np.float64)
-    closed = np.vstack([xy, xy[:1]])
-    s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(closed, axis=0).T))]
-    n = max(int(round(s[-1] / spacing)), 8)
-    sq = np.arange(n) * (s[-1] / n)
-    return np.stack([np.interp(sq, s, closed[:, 0]), np.interp(sq, s, closed[:, 1])], axis=1)
 
 
 def _components(free: np.ndarray):
@@ -99,11 +85,6 @@ def _prune_spurs(skel: np.ndarray) -> np.ndarray:
     return sk
 
 
-def _signed_area(xy: np.ndarray) -> float:
-    x, y = xy[:, 0], xy[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-
-
 def _loop_in_component(comp: np.ndarray, hole_lab: np.ndarray, hole_id: int):
     """Medial loop (K, 2) in (row, col) cell-centre coordinates of the component crop."""
     from scipy.ndimage import label
@@ -123,7 +104,7 @@ def _loop_in_component(comp: np.ndarray, hole_lab: np.ndarray, hole_id: int):
     contours = find_contours(np.pad(face, 1).astype(np.float32), 0.5)
     if not contours:
         return None
-    best = max(contours, key=lambda c: abs(_signed_area(c)))
+    best = max(contours, key=lambda c: abs(signed_area(c)))
     if len(best) < 8:
         return None
     loop = best[:-1] - 1.0 if np.allclose(best[0], best[-1]) else best - 1.0
@@ -246,12 +227,12 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
         raise CenterlineError(f"map {m.yaml_path or ''}: the skeleton of the free space has no closed loop")
     # (row, col) cell-centre coordinates -> world
     xy = m.cell_to_world(np.stack([loop_rc[:, 1] + 0.5, loop_rc[:, 0] + 0.5], axis=1))
-    fine = resample_loop(xy, 0.5 * m.resolution)
+    fine = resample_polyline(xy, 0.5 * m.resolution)
     if smooth > 0:
         sig = smooth / (loop_length(fine) / len(fine))
         fine = np.stack([gaussian_filter1d(fine[:, k], sig, mode="wrap") for k in (0, 1)], axis=1)
     want_ccw = direction != "cw"
-    if (_signed_area(fine) > 0) != want_ccw:
+    if (signed_area(fine) > 0) != want_ccw:
         fine = fine[::-1]
     from scipy.ndimage import map_coordinates
 
@@ -259,9 +240,7 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
     reach = float(3.0 * edt[mask].max() + 0.5)
 
     def widths(pts):
-        tang = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
-        tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-        right = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
+        right = right_normals(pts)
         w_r = _march(mask, m, pts, right, reach)
         w_l = _march(mask, m, pts, -right, reach)
         if width_cap and width_cap > 0:
@@ -272,7 +251,7 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
             w_l = np.minimum.reduce([w_l, width_cap * _circular_median(w_l, win), 2.0 * near])
         return right, w_r, w_l
 
-    pts = resample_loop(fine, spacing)
+    pts = resample_polyline(fine, spacing)
     for _ in range(recentre):
         # move to the middle of the (robust) walls; the shift is smoothed and kept small
         right, w_r, w_l = widths(pts)
@@ -280,7 +259,7 @@ def extract_centerline(m: OccupancyMap, spacing: float = 0.1, *, direction: str 
         sig = max(smooth, 0.3, float(np.median(w_r + w_l))) / (loop_length(pts) / len(pts))
         shift = gaussian_filter1d(shift, sig, mode="wrap")
         shift = np.clip(shift, -0.25 * np.minimum(w_r, w_l), 0.25 * np.minimum(w_r, w_l))
-        pts = resample_loop(pts + shift[:, None] * right, spacing)
+        pts = resample_polyline(pts + shift[:, None] * right, spacing)
     if start_xy is not None:
         j = int(np.argmin(np.hypot(*(pts - np.asarray(start_xy, dtype=np.float64)).T)))
         pts = np.roll(pts, -j, axis=0)

@@ -25,6 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxrace.curves import PeriodicSpline, arc_resample, curvature, right_normals
+from jaxrace.vehicle import CAR_WIDTH, WHEELBASE
+
 __all__ = [
     "MAX_STEER",
     "WHEELBASE",
@@ -39,7 +42,6 @@ __all__ = [
     "write_track_files",
 ]
 
-WHEELBASE = 0.3302  # m, F1TENTH car
 MAX_STEER = 0.34  # rad
 
 
@@ -66,36 +68,6 @@ class GeneratedTrack:
 # --------------------------------------------------------------------------- geometry helpers
 
 
-def _closed_spline(ctrl: np.ndarray):
-    from scipy.interpolate import CubicSpline
-
-    pts = np.vstack([ctrl, ctrl[:1]])
-    chord = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-    return CubicSpline(chord, pts, bc_type="periodic"), chord[-1]
-
-
-def _arc_resample(spl, t_end: float, spacing: float, scale: float = 1.0):
-    """Equal arc-length samples of scale * spl on [0, t_end): points, curvature, length."""
-    tt = np.linspace(0.0, t_end, 4000 + 1)
-    d1 = spl(tt, 1) * scale
-    sp1 = np.linalg.norm(d1, axis=1)
-    s = np.r_[0.0, np.cumsum(0.5 * (sp1[1:] + sp1[:-1]) * np.diff(tt))]
-    length = s[-1]
-    n = max(int(round(length / spacing)), 16)
-    tq = np.interp(np.arange(n) * (length / n), s, tt)
-    p = spl(tq) * scale
-    d1 = spl(tq, 1) * scale
-    d2 = spl(tq, 2) * scale
-    kap = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1) ** 3
-    return p, kap, float(length)
-
-
-def _right_normals(p: np.ndarray) -> np.ndarray:
-    t = np.roll(p, -1, axis=0) - np.roll(p, 1, axis=0)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    return np.stack([t[:, 1], -t[:, 0]], axis=1)
-
-
 def _smooth_noise(rng: np.random.Generator, n: int, modes: int = 4) -> np.ndarray:
     """Smooth periodic noise (n,) in [-1, 1] from a few random Fourier modes."""
     u = np.arange(n) / n * 2.0 * np.pi
@@ -104,12 +76,6 @@ def _smooth_noise(rng: np.random.Generator, n: int, modes: int = 4) -> np.ndarra
         f += rng.normal() / k * np.cos(k * u + rng.uniform(0, 2 * np.pi))
     f -= f.mean()
     return f / max(np.max(np.abs(f)), 1e-9)
-
-
-def _curvature_closed(p: np.ndarray) -> np.ndarray:
-    d1 = (np.roll(p, -1, axis=0) - np.roll(p, 1, axis=0)) / 2.0
-    d2 = np.roll(p, -1, axis=0) - 2.0 * p + np.roll(p, 1, axis=0)
-    return (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1) ** 3
 
 
 def check_track(centerline: np.ndarray, min_radius: float, wall_gap: float) -> dict:
@@ -123,7 +89,7 @@ def check_track(centerline: np.ndarray, min_radius: float, wall_gap: float) -> d
     seg = np.hypot(*np.diff(np.vstack([p, p[:1]]), axis=0).T)
     length = float(seg.sum())
     s = np.r_[0.0, np.cumsum(seg)[:-1]]
-    kap = _curvature_closed(p)
+    kap = curvature(p, method="diff")
     r_min = float(1.0 / max(np.max(np.abs(kap)), 1e-12))
     # the inner side of a turn: left for kappa > 0
     w_in = np.where(kap > 0, c[:, 3], c[:, 2])
@@ -150,7 +116,7 @@ def _start_on_straight(p: np.ndarray, spacing: float) -> int:
     from scipy.ndimage import uniform_filter1d
 
     win = max(int(min(10.0, 0.2 * spacing * len(p)) / spacing), 3)
-    k = uniform_filter1d(np.abs(_curvature_closed(p)), win, mode="wrap")
+    k = uniform_filter1d(np.abs(curvature(p, method="diff")), win, mode="wrap")
     return int(np.argmin(k))
 
 
@@ -252,10 +218,9 @@ def generate_track(seed: int, *, length: float = 90.0, width: float = 2.2, varyi
         ang = (np.arange(n) + rng.uniform(-0.3, 0.3, n)) * (2 * np.pi / n)
         rad = 1.0 + rng.uniform(-radial_jitter, radial_jitter, n)
         ctrl = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
-        spl, t_end = _closed_spline(ctrl)
-        _, _, unit_len = _arc_resample(spl, t_end, 0.01)
-        scale = length / unit_len
-        p, _, _ = _arc_resample(spl, t_end, spacing, scale)
+        unit_len = PeriodicSpline(ctrl).arc_table(300)[1][-1]
+        p = arc_resample(ctrl * (length / unit_len), spacing=spacing, min_points=16,
+                         samples_per_segment=300).points
         if varying_width:
             tot = lo_w + (hi_w - lo_w) * 0.5 * (1.0 + _smooth_noise(rng, len(p)))
             share = 0.5 + 0.12 * _smooth_noise(rng, len(p), modes=3)
@@ -286,7 +251,7 @@ def rasterise_track(centerline: np.ndarray, resolution: float = 0.05, margin: fl
 
     c = np.asarray(centerline, dtype=np.float64)
     p = c[:, :2]
-    nrm = _right_normals(p)
+    nrm = right_normals(p)
     right = p + nrm * c[:, 2:3]
     left = p - nrm * c[:, 3:4]
     allw = np.vstack([right, left])
@@ -333,7 +298,7 @@ def write_track_files(out_dir: str | Path, name: str, track: GeneratedTrack, *, 
     NAME_preview.png. Returns a summary dict (paths, length, widths, lap time, ...)."""
     from .formats import write_centerline_csv, write_raceline_csv
     from .maps import load_map
-    from .raceline import CAR_WIDTH, RACETRACKS_LIMITS, min_curvature_raceline, plot_raceline
+    from .raceline import RACETRACKS_LIMITS, min_curvature_raceline, plot_raceline
 
     limits = RACETRACKS_LIMITS if limits is None else limits
     vehicle_width = CAR_WIDTH if vehicle_width is None else vehicle_width

@@ -36,8 +36,10 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from jaxrace.curves import PeriodicSpline, arc_resample, lap_time, right_normals, self_intersection
+from jaxrace.vehicle import CAR_WIDTH
+
 __all__ = [
-    "CAR_WIDTH",
     "RACETRACKS_LIMITS",
     "RacelineError",
     "RacelineResult",
@@ -45,20 +47,14 @@ __all__ = [
     "VehicleLimits",
     "bounds_from_map",
     "bounds_from_widths",
-    "closed_curvature",
-    "lap_time",
     "min_curvature_line",
     "min_curvature_raceline",
     "plot_raceline",
     "prepare_reference",
     "raceline_from_centerline",
-    "spline_raceline",
     "velocity_profile",
     "wall_clearance",
 ]
-
-CAR_WIDTH = 0.31  # m, F1TENTH car width (the paper's vehicle)
-
 
 class RacelineError(ValueError):
     """The raceline cannot be computed (bad input, infeasible width, solver failure)."""
@@ -233,19 +229,6 @@ def velocity_profile(kappa, ds, limits: VehicleLimits = RACETRACKS_LIMITS, close
     return v, ax
 
 
-def lap_time(v, ds, closed: bool = True) -> float:
-    """Time [s] over the line with constant acceleration between points: sum 2 ds/(v_i+v_{i+1})."""
-    v = np.asarray(v, dtype=np.float64)
-    d = _segment_lengths(ds, v.size)
-    v_next = np.roll(v, -1)
-    if not closed:
-        v, v_next, d = v[:-1], v_next[:-1], d[:-1]
-    vs = v + v_next
-    if np.any(vs <= 0):
-        raise RacelineError("speed profile has a standstill segment; lap time is infinite")
-    return float(np.sum(2.0 * d / vs))
-
-
 # --------------------------------------------------------------------------- spline operators
 
 
@@ -275,15 +258,6 @@ def _spline_matrices(n: int):
     k1.sum_duplicates()
     k2.sum_duplicates()
     return k1, k2
-
-
-def closed_curvature(xy: np.ndarray) -> np.ndarray:
-    """Curvature [1/m] (left turn > 0) at the points of the closed periodic cubic spline through xy."""
-    xy = np.asarray(xy, dtype=np.float64)
-    k1, k2 = _spline_matrices(len(xy))
-    d1, d2 = k1 @ xy, k2 @ xy
-    q = d1[:, 0] ** 2 + d1[:, 1] ** 2
-    return (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / q**1.5
 
 
 # --------------------------------------------------------------------------- reference line
@@ -324,61 +298,60 @@ def _check_centerline(c: np.ndarray) -> np.ndarray:
     return c
 
 
+def _check_step(name: str, value: float) -> float:
+    if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
+        raise RacelineError(f"{name} must be a positive length in m, got {value!r}")
+    return float(value)
+
+
+def _check_simple_loop(c: np.ndarray) -> None:
+    """Refuse a centerline whose polyline crosses or touches itself (a figure 8, points out of
+    driving order): the corridor and the lateral shifts are undefined there."""
+    hit = self_intersection(c[:, :2])
+    if hit is not None:
+        i, j = hit
+        x, y = c[i, 0], c[i, 1]
+        raise RacelineError(
+            f"centerline crosses itself near (x={x:.2f}, y={y:.2f}) (segments {i} and {j} of {len(c)}): "
+            "a track loop must be a simple closed curve with its points in driving order")
+
+
 def prepare_reference(centerline: np.ndarray, spacing: float = 0.25, smooth: float = 0.0) -> Reference:
     """Resample a closed centerline (N, 4) [x, y, w_right, w_left] at equal arc length.
 
     spacing [m]: target point spacing (the exact value is L / round(L / spacing)).
     smooth [m]: standard deviation of a circular Gaussian filter applied to the resampled
     points (0 = interpolate only); the widths are shifted so the walls stay in place.
+    Raises RacelineError for a self-intersecting centerline or a non-positive spacing.
     """
-    from scipy.interpolate import CubicSpline
     from scipy.ndimage import gaussian_filter1d
 
     c = _check_centerline(centerline)
-    if not (np.isfinite(spacing) and spacing > 0):
-        raise RacelineError(f"spacing must be positive, got {spacing}")
-    pts = np.vstack([c[:, :2], c[:1, :2]])
-    chord = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-    spl = CubicSpline(chord, pts, bc_type="periodic")
-    wr = np.r_[c[:, 2], c[0, 2]]
-    wl = np.r_[c[:, 3], c[0, 3]]
-    # arc length of the spline via dense sampling
-    tt = np.linspace(0.0, chord[-1], 20 * len(c) + 1)
-    dense = spl(tt)
-    s_dense = np.r_[0.0, np.cumsum(np.hypot(*np.diff(dense, axis=0).T))]
-    length = s_dense[-1]
-    n = max(int(round(length / spacing)), 8)
-    s_new = np.arange(n) * (length / n)
-    t_new = np.interp(s_new, s_dense, tt)
-    p = spl(t_new)
-    w_r = np.interp(t_new, chord, wr)
-    w_l = np.interp(t_new, chord, wl)
+    spacing = _check_step("spacing", spacing)
+    _check_simple_loop(c)
+    r = arc_resample(c[:, :2], spacing=spacing, min_points=8)
+    p, n, length = r.points, len(r.points), r.length
+    w_r = np.interp(r.t, r.spline.knots, np.r_[c[:, 2], c[0, 2]])
+    w_l = np.interp(r.t, r.spline.knots, np.r_[c[:, 3], c[0, 3]])
     if smooth > 0:
+        s_new = r.s
         sig = smooth / (length / n)
         p_s = np.stack([gaussian_filter1d(p[:, i], sig, mode="wrap") for i in (0, 1)], axis=1)
         # re-parameterise the smoothed curve to equal spacing again
-        closed = np.vstack([p_s, p_s[:1]])
-        s_c = np.r_[0.0, np.cumsum(np.hypot(*np.diff(closed, axis=0).T))]
-        spl_s = CubicSpline(s_c, closed, bc_type="periodic")
-        shifted = np.interp(s_new * s_c[-1] / length, s_c, np.r_[np.arange(n), n])
+        spl_s = PeriodicSpline(p_s)
+        s_c = spl_s.knots
+        shifted = np.interp(s_new * s_c[-1] / length, s_c, np.r_[np.arange(len(p_s)), len(p_s)])
         p_raw = p
         p = spl_s(s_new * s_c[-1] / length)
         # shift widths: offset of the smoothed point from the raw line along the normal
         idx = np.clip(np.round(shifted).astype(int) % n, 0, n - 1)
-        nrm = _right_normals(p)
+        nrm = right_normals(p)
         delta = np.einsum("ij,ij->i", p - p_raw[idx], nrm)
         w_r = w_r[idx] - delta
         w_l = w_l[idx] + delta
         length = s_c[-1]
-    nrm = _right_normals(p)
+    nrm = right_normals(p)
     return Reference(p=p, n=nrm, w_right=w_r, w_left=w_l, h=float(length / n))
-
-
-def _right_normals(p: np.ndarray) -> np.ndarray:
-    k1, _ = _spline_matrices(len(p))
-    d1 = k1 @ p
-    t = d1 / np.linalg.norm(d1, axis=1, keepdims=True)
-    return np.stack([t[:, 1], -t[:, 0]], axis=1)
 
 
 def bounds_from_widths(ref: Reference, half_width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -540,31 +513,11 @@ def _solve_mincurv_qp(nrm, kap, grads, lo, hi, kappa_max=None, ridge=1e-7, lengt
     return np.clip(x[:n], lo, hi), x[3 * n:]
 
 
-def _resample_closed(xy: np.ndarray, spacing: float):
-    """Closed chord-length cubic spline through xy, resampled at equal arc length.
-
-    Returns (points (N, 2), right normals (N, 2), exact spacing h [m])."""
-    from scipy.interpolate import CubicSpline
-
-    pts = np.vstack([xy, xy[:1]])
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    keep = np.r_[seg > 1e-9]
-    if not keep.all():
-        xy = xy[keep]
-        pts = np.vstack([xy, xy[:1]])
-        seg = np.hypot(*np.diff(pts, axis=0).T)
-    chord = np.r_[0.0, np.cumsum(seg)]
-    spl = CubicSpline(chord, pts, bc_type="periodic")
-    tt = np.linspace(0.0, chord[-1], 8 * len(xy) + 1)
-    sp1 = np.linalg.norm(spl(tt, 1), axis=1)
-    s_dense = np.r_[0.0, np.cumsum(0.5 * (sp1[1:] + sp1[:-1]) * np.diff(tt))]
-    length = s_dense[-1]
-    n = max(int(round(length / spacing)), 8)
-    tq = np.interp(np.arange(n) * (length / n), s_dense, tt)
-    p = spl(tq)
-    d1 = spl(tq, 1)
-    t = d1 / np.linalg.norm(d1, axis=1, keepdims=True)
-    return p, np.stack([t[:, 1], -t[:, 0]], axis=1), float(length / n)
+def _resample_line(xy: np.ndarray, spacing: float):
+    """(points (N, 2), right normals (N, 2), exact spacing h [m]) of the closed line xy
+    resampled at equal arc length ~spacing."""
+    r = arc_resample(xy, spacing=spacing, min_points=8)
+    return r.points, r.right_normals, r.spacing
 
 
 def _ray_polyline(orig, dirs, poly, back: float = 0.3, k: int = 24):
@@ -616,6 +569,7 @@ def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max
                        iters_min: int = 3, max_iter: int = 40, tol_kappa: float = 0.01,
                        tol_step: float = 0.005, start: np.ndarray | None = None,
                        linearisation: str = "frozen", length_weight: float = 0.0,
+                       max_growth: float = 1.6, max_lin_error: float = 0.5,
                        verbose: bool = False):
     """Iterative minimum-curvature QP (Heilmeier et al. 2019) inside a corridor.
 
@@ -639,10 +593,15 @@ def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max
     one. On the racetracks the frozen line is the faster one (it matches the shipped TUM
     racelines); "full" gives the geometric minimum-curvature line. length_weight [1/m^2]
     adds length_weight * (lap length) to the objective (0: pure curvature).
+    Divergence is an error (RacelineError naming what diverged): the line growing longer than
+    max_growth x the reference, or a linearisation error above max_lin_error [1/m] after the
+    last iteration (both come from a corridor that folds, e.g. centerline points out of order).
     Returns (points (N, 2) of the final line, info dict: iterations, lin_error, max_step).
     """
     if linearisation not in ("frozen", "full"):
         raise RacelineError(f"linearisation must be 'frozen' or 'full', got {linearisation!r}")
+    if int(max_iter) < 1:
+        raise RacelineError(f"max_iter must be >= 1, got {max_iter}")
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
     nn = len(ref.p)
@@ -655,7 +614,7 @@ def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max
         cur_lo, cur_hi = lo, hi
         damp_iters = iters_min
     else:
-        p, nrm, h = _resample_closed(np.asarray(start, dtype=np.float64), ref.h)
+        p, nrm, h = _resample_line(np.asarray(start, dtype=np.float64), ref.h)
         cur_hi = _ray_polyline(p, nrm, right)
         cur_lo = np.minimum(-_ray_polyline(p, -nrm, left), cur_hi)
         damp_iters = 1
@@ -677,7 +636,14 @@ def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max
         if verbose:
             print(f"iqp {it}: N {len(p)} max shift {smax:.4f} m, lin_err {lin_err:.4f} 1/m, "
                   f"sum k^2 ds {np.sum(kap_true**2) * h:.4f}, max|k| {np.max(np.abs(kap_true)):.3f}")
-        p, nrm, h = _resample_closed(r, ref.h)
+        if not np.all(np.isfinite(r)):
+            raise RacelineError(f"raceline iteration diverged at iteration {it}: non-finite points")
+        p, nrm, h = _resample_line(r, ref.h)
+        if h * len(p) > max_growth * ref.length:
+            raise RacelineError(
+                f"raceline iteration diverged at iteration {it}: the line grew to {h * len(p):.1f} m "
+                f"({len(p)} points) against the reference's {ref.length:.1f} m ({nn} points; limit "
+                f"{max_growth} x); is the centerline in driving order and inside the track?")
         cur_hi = _ray_polyline(p, nrm, right)
         cur_lo = np.minimum(-_ray_polyline(p, -nrm, left), cur_hi)
         if it >= damp_iters and lin_err <= tol_kappa and smax <= tol_step:
@@ -686,39 +652,15 @@ def min_curvature_line(ref: Reference, lo: np.ndarray, hi: np.ndarray, kappa_max
             relax = 0.5
             ridge = min(ridge * 30.0, 1e-2)
         prev = smax
+    if lin_err > max_lin_error:
+        raise RacelineError(
+            f"raceline iteration diverged: after {it} iterations the curvature model is off by "
+            f"{lin_err:.3g} 1/m (limit {max_lin_error}); is the centerline in driving order and "
+            "inside the track?")
     return p, {"iterations": it, "lin_error": lin_err, "max_step": smax}
 
 
 # --------------------------------------------------------------------------- final line
-
-
-def spline_raceline(xy: np.ndarray, step: float = 0.2, samples_per_seg: int = 16):
-    """Resample the closed uniform-parameter cubic spline through xy (N, 2) at equal arc length.
-
-    Returns s (M,), points (M, 2), psi (M,) [rad, 0 along +x, in (-pi, pi]], kappa (M,) [1/m]
-    and the lap length [m]; the exact step is length / round(length / step).
-    """
-    from scipy.interpolate import CubicSpline
-
-    xy = np.asarray(xy, dtype=np.float64)
-    nn = len(xy)
-    t = np.arange(nn + 1, dtype=np.float64)
-    spl = CubicSpline(t, np.vstack([xy, xy[:1]]), bc_type="periodic")
-    tt = np.linspace(0.0, nn, nn * samples_per_seg + 1)
-    sp1 = np.linalg.norm(spl(tt, 1), axis=1)
-    s_dense = np.r_[0.0, np.cumsum(0.5 * (sp1[1:] + sp1[:-1]) * np.diff(tt))]
-    length = float(s_dense[-1])
-    m = max(int(round(length / step)), 4)
-    s = np.arange(m) * (length / m)
-    tq = np.interp(s, s_dense, tt)
-    for _ in range(2):  # Newton refinement of t(s)
-        tq = tq - (np.interp(tq, tt, s_dense) - s) / np.linalg.norm(spl(tq, 1), axis=1)
-    pts = spl(tq)
-    d1 = spl(tq, 1)
-    d2 = spl(tq, 2)
-    psi = np.arctan2(d1[:, 1], d1[:, 0])
-    kap = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1) ** 3
-    return s, pts, psi, kap, length
 
 
 @dataclasses.dataclass
@@ -770,6 +712,8 @@ def min_curvature_raceline(centerline: np.ndarray, occ_map=None, *, vehicle_widt
     t0 = time.perf_counter()
     if not (vehicle_width >= 0 and margin >= 0):
         raise RacelineError("vehicle_width and margin must be >= 0")
+    step = _check_step("step", step)
+    spacing = _check_step("spacing", spacing)
     half = 0.5 * vehicle_width
     need = half + margin
     ref = prepare_reference(centerline, spacing=spacing, smooth=smooth)
@@ -797,7 +741,8 @@ def min_curvature_raceline(centerline: np.ndarray, occ_map=None, *, vehicle_widt
         line, info = min_curvature_line(ref, lo, hi, kappa_max=kappa_max, start=line, verbose=verbose,
                                         linearisation=linearisation, length_weight=length_weight)
         iters += info["iterations"]
-        s, pts, psi, kap, length = spline_raceline(line, step=step)
+        fin = arc_resample(line, spacing=step, knots="uniform", samples_per_segment=16)
+        s, pts, psi, kap, length = fin.s, fin.points, fin.heading, fin.curvature, fin.length
         mid = 0.5 * (pts + np.roll(pts, -1, axis=0))
         if clear_fn is not None:
             clr = np.minimum(clear_fn(pts), clear_fn(mid))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
 from collections.abc import Sequence
 from importlib import resources
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxrace.curves import resample_closed
+from jaxrace.curves import PeriodicSpline, lap_time, resample_closed
 from jaxrace.tracks.formats import (
     read_centerline_csv,
     read_raceline_csv,
@@ -70,19 +71,12 @@ class TrackData:
     @property
     def lap_time_estimate(self) -> float:
         """Lap time (s) of the raceline's own speed profile."""
-        r = self.raceline_raw
-        s = np.append(r[:, 0], self.length)
-        v = np.append(r[:, 5], r[0, 5])
-        v_mid = 0.5 * (v[1:] + v[:-1])
-        return float(np.sum(np.diff(s) / np.maximum(v_mid, 1e-3)))
+        return self.lap_time_at_cap(np.inf)
 
     def lap_time_at_cap(self, v_cap: float) -> float:
         """Lap time (s) of the raceline's profile with the speed capped at v_cap (m/s)."""
         r = self.raceline_raw
-        s = np.append(r[:, 0], self.length)
-        v = np.minimum(np.append(r[:, 5], r[0, 5]), v_cap)
-        v_mid = 0.5 * (v[1:] + v[:-1])
-        return float(np.sum(np.diff(s) / np.maximum(v_mid, 1e-3)))
+        return lap_time(np.minimum(r[:, 5], v_cap), np.diff(np.append(r[:, 0], self.length)))
 
 
 @struct.dataclass
@@ -113,24 +107,12 @@ class TrackSet:
         return self.length / self.num_points
 
 
-def _resample_knots(xy: np.ndarray, n: int) -> tuple[np.ndarray, float, np.ndarray]:
-    """(points (n, 2), lap length m, arc length of each input point (M,)): `curves.resample_closed`."""
-    return resample_closed(xy, n, return_knot_s=True)
-
-
 def _line_from_raceline(raceline: np.ndarray, sdf: np.ndarray, m: OccupancyMap, n: int):
     """(n, 7) [s, x, y, psi, kappa, vx, width] from an (M, 7) raceline; also the lap length."""
-    from scipy.interpolate import CubicSpline
-
-    pts, length, s_in = _resample_knots(raceline[:, 1:3], n)
+    pts, length, s_in = resample_closed(raceline[:, 1:3], n, return_knot_s=True)
     s = np.arange(n) * length / n
-    closed = np.concatenate([pts, pts[:1]])
-    sp = CubicSpline(np.append(s, length), closed, bc_type="periodic")
-    d1, d2 = sp(s, 1), sp(s, 2)
-    psi = np.arctan2(d1[:, 1], d1[:, 0])
-    kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(
-        np.hypot(d1[:, 0], d1[:, 1]) ** 3, 1e-12
-    )
+    sp = PeriodicSpline(pts, knots=np.append(s, length))
+    psi, kappa = sp.heading(s), sp.curvature(s)
     v = np.interp(s, np.append(s_in, length), np.append(raceline[:, 5], raceline[0, 5]))
     cr = np.floor(m.world_to_cell(pts)).astype(int)
     h, w = sdf.shape
@@ -187,13 +169,27 @@ def resolve_track(track: str | os.PathLike) -> Path:
     raise MapError(f"unknown track {name!r}: not a map yaml path and not one of: {known}")
 
 
-def _cache_dir(yaml_path: Path, m: OccupancyMap) -> Path:
-    h = hashlib.sha1()
-    h.update(yaml_path.read_bytes())
-    if m.image_path is not None:
-        h.update(m.image_path.read_bytes())
-    root = Path(os.environ.get("JAXRACE_CACHE", Path.home() / ".cache" / "jaxrace"))
-    return root / "tracks" / f"{yaml_path.stem}-{h.hexdigest()[:12]}"
+CACHE_VERSION = 2  # bump when the centerline / raceline algorithms change what they make
+
+
+def cache_root() -> Path:
+    """Root of the on-disk caches: $JAXRACE_CACHE or ~/.cache/jaxrace."""
+    return Path(os.environ.get("JAXRACE_CACHE", Path.home() / ".cache" / "jaxrace"))
+
+
+def _cache_dir(yaml_path: Path, m: OccupancyMap, inputs: Sequence[Path | None] = (),
+               settings: dict | None = None) -> Path:
+    """Cache folder of what `load_track` makes for a map: keyed on the content of every input
+    file (yaml, image, the centerline / raceline CSVs beside the map) and the settings."""
+    h = hashlib.sha256()
+    h.update(f"jaxrace-track-cache v{CACHE_VERSION}".encode())
+    for label, path in [("yaml", yaml_path), ("image", m.image_path)] + [
+            (f"input{i}", p) for i, p in enumerate(inputs)]:
+        h.update(f"\0{label}:".encode())
+        h.update(path.read_bytes() if path is not None else b"<none>")
+    h.update(b"\0settings:")
+    h.update(json.dumps(settings or {}, sort_keys=True, default=repr).encode())
+    return cache_root() / "tracks" / f"{yaml_path.stem}-{h.hexdigest()[:16]}"
 
 
 def load_track(
@@ -215,7 +211,8 @@ def load_track(
     if race_csv is not None:
         raceline = read_raceline_csv(race_csv)
     else:
-        cache = _cache_dir(yaml_path, m)
+        cache = _cache_dir(yaml_path, m, [center_csv], {
+            "binarize": binarize, "raceline_kwargs": raceline_kwargs or {}})
         cached_race = cache / "raceline.csv"
         cached_center = cache / "centerline.csv"
         if centerline is None and cached_center.is_file():
