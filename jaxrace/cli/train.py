@@ -1,34 +1,49 @@
-"""Train a self-play PPO racing policy with a live progress bar, CSV metrics and checkpoints.
+"""Train a self-play PPO racing policy with a live progress bar, metrics and checkpoints.
 
-    python scripts/train.py --preset quick|cpu|gpu [--track NAME|PATH ...] [--out DIR]
-                            [--set key=value ...] [--resume DIR] [--eval EPISODES] [--fused]
+    jaxrace-train --preset quick|cpu|gpu|test [--track NAME|PATH ...] [--out DIR]
+                  [--set key=value ...] [--resume DIR] [--overwrite] [--eval EPISODES] [--fused]
+                  [--log csv,tensorboard,wandb] [--config FILE] [--print-config]
+                  [--keep-last N] [--keep-best METRIC] [--distributed ...] [--debug]
 
 The host loop calls `train_chunk(state) -> (state, metrics)` for Config.chunk_updates updates at
 a time. By default a chunk runs the rollout and the learning phase of each update as two
 ahead-of-time compiled programs, timed apart (rollout_s / update_s are exact sums). With
 --fused a chunk is ONE compiled lax.scan of all its updates (no host round trip per update) and
-the phase split comes from a separate measurement at the end. After each chunk the script
-appends one CSV row per update to DIR/metrics.csv, updates the tqdm bar and writes
-DIR/checkpoint (atomically). At the end it writes DIR/curves.png, optionally evaluates car 0
-against a 1.5 m/s pure-pursuit car starting 2-8 m ahead, and prints as its LAST line one JSON
-object (agent_steps_per_s, rollout_s, update_s, final_return, checkpoint, ...).
+the phase split comes from a separate measurement at the end.
+
+The run folder (jaxrace.train.runs): everything is checked first (config, tracks, checkpoint);
+then the folder is claimed (an existing run is refused unless --resume or --overwrite; a lock
+file keeps a second writer out) and config.json written. After each chunk one row per update is
+appended to DIR/metrics.csv (and sent to TensorBoard / W&B with --log; jaxrace.train.logging),
+the tqdm bar updated and DIR/checkpoint written (atomically; --keep-last / --keep-best keep
+more in DIR/checkpoints/). DIR/curves.png is refreshed every --plot-every chunks, at the end
+and on interrupt. Optionally car 0 is evaluated at the end against a 1.5 m/s pure-pursuit car
+starting 2-8 m ahead. The LAST printed line is one JSON object (agent_steps_per_s, rollout_s,
+update_s, final_return, checkpoint, planned_updates, ...).
 
 Config.max_minutes > 0 sets a wall-clock budget (from the start, compile included): after the
 first chunk the script fixes the number of updates that fit and anneals the LR to 0 there (the
-horizon is a traced HyperParams leaf, saved in checkpoints; no recompile).
+horizon is a traced HyperParams leaf, saved in checkpoints; no recompile). The planned end is
+saved in the checkpoint (planned_updates), so --resume stops there too.
 
 --resume DIR continues from DIR/checkpoint bit-for-bit as an uninterrupted run with the same
-seed would (only chunk_updates / num_updates / max_minutes may be changed with --set; a larger
-num_updates re-targets the LR anneal to the new end; the budget is not re-applied). Ctrl-C saves the last
-chunk's state (the running chunk is finished first; a second Ctrl-C abandons it) and exits
-(code 130); a non-finite loss stops training, reports the
-update and keeps the last good checkpoint (code 3).
+seed would (only chunk_updates / num_updates / max_minutes may be changed with --set; a new
+num_updates re-targets the LR anneal and the end to it; the budget is not re-applied).
+Ctrl-C saves the last chunk's state (the running chunk is finished first; a second Ctrl-C
+abandons it) and exits (code 130); a non-finite loss stops training, reports the update and
+keeps the last good checkpoint (code 3). Project errors (bad config, map, CSV, checkpoint, a
+run folder in use) print one line and exit 2; --debug shows their traceback.
+
+Several hosts: --distributed (or JAX_COORDINATOR_ADDRESS in the environment) calls
+jax.distributed.initialize before anything touches JAX (with --coordinator / --num-processes /
+--process-id when given, else the cluster's auto-detection); every process runs this same
+command with the same --out, and only process 0 claims the folder and writes logs and
+checkpoints. Set num_devices to the global device count to train data-parallel over all hosts.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -40,111 +55,153 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxrace.cli._errors import add_debug_flag, cli_main
 from jaxrace.train import checkpoint as ckpt
+from jaxrace.train import runs
 from jaxrace.train.config import Config, ConfigError, enable_compilation_cache, parse_overrides
 
 LIVE_KEYS = ("return", "laps", "overtakes", "collisions")
+LOWER_IS_BETTER = ("collisions", "crash", "car_collisions", "pp_collisions", "lap_time", "loss",
+                   "v_loss", "pg_loss")
 
 
 def log(*a):
     print(*a, file=sys.stderr, flush=True)
 
 
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="jaxrace-train", description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    g = ap.add_argument_group("configuration")
+    g.add_argument("--preset", default=None, help="quick | cpu | gpu | test (default quick)")
+    g.add_argument("--config", default=None, metavar="FILE",
+                   help="rerun from a saved config.json (or a run folder holding one); --set "
+                        "and --track still apply")
+    g.add_argument("--track", nargs="+", default=None, help="track names or map yaml paths")
+    g.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="Config overrides, e.g. --set num_envs=128 lr=1e-4 hidden=64,64")
+    g.add_argument("--print-config", action="store_true",
+                   help="print the resolved Config as JSON and exit")
+    g = ap.add_argument_group("run folder")
+    g.add_argument("--out", default=None, help="run directory (default runs/<preset>-<time>)")
+    g.add_argument("--resume", default=None, help="run directory (or checkpoint) to continue")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out (its config, checkpoints, metrics)")
+    g.add_argument("--max-updates", type=int, default=None,
+                   help="stop (with a checkpoint) after this many updates in this invocation")
+    g.add_argument("--keep-last", type=int, default=0, metavar="N",
+                   help="also keep the N newest chunk checkpoints in DIR/checkpoints/")
+    g.add_argument("--keep-best", default=None, metavar="METRIC",
+                   help="keep DIR/checkpoints/best: the chunk with the best mean of this "
+                        "training metric (e.g. pp_ahead, return, collisions: lower is better "
+                        "for collision / crash / lap_time / loss metrics)")
+    g = ap.add_argument_group("logging")
+    g.add_argument("--log", default="csv", metavar="BACKENDS",
+                   help="comma-separated: csv (always on), tensorboard (DIR/tb), wandb "
+                        "(DIR/wandb; WANDB_MODE=offline for no network)")
+    g.add_argument("--plot-every", type=int, default=10, metavar="CHUNKS",
+                   help="refresh DIR/curves.png every this many chunks (0: only at the end)")
+    g.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    g.add_argument("--no-plot", action="store_true", help="no curves.png")
+    g = ap.add_argument_group("evaluation and timing")
+    g.add_argument("--eval", type=int, default=0, metavar="EPISODES",
+                   help="evaluate vs a pure-pursuit car at the end (0: off)")
+    g.add_argument("--eval-time", type=float, default=None, help="s per eval episode")
+    g.add_argument("--eval-speed", type=float, default=1.5, help="m/s of the eval opponent")
+    g.add_argument("--fused", action="store_true",
+                   help="run each chunk as ONE jitted scan of updates (rollout_s / update_s "
+                        "then come from a separate measurement at the end)")
+    g.add_argument("--no-timing", action="store_true",
+                   help="with --fused: skip the end-of-run rollout/update measurement")
+    g = ap.add_argument_group("several hosts")
+    g.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize (auto-detects SLURM / Open MPI / TPU "
+                        "unless the three options below are given)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordinator (env JAX_COORDINATOR_ADDRESS)")
+    g.add_argument("--num-processes", type=int, default=None,
+                   help="number of processes (env JAX_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, default=None,
+                   help="this process's index (env JAX_PROCESS_ID)")
+    add_debug_flag(ap)
+    return ap
+
+
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--preset", default="quick", help="quick | cpu | gpu | test")
-    ap.add_argument("--track", nargs="+", default=None, help="track names or map yaml paths")
-    ap.add_argument("--out", default=None, help="run directory (default runs/<preset>-<time>)")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
-                    help="Config overrides, e.g. --set num_envs=128 lr=1e-4 hidden=64,64")
-    ap.add_argument("--resume", default=None, help="run directory (or checkpoint) to continue")
-    ap.add_argument("--eval", type=int, default=0, metavar="EPISODES",
-                    help="evaluate vs a pure-pursuit car at the end (0: off)")
-    ap.add_argument("--eval-time", type=float, default=None, help="s per eval episode")
-    ap.add_argument("--eval-speed", type=float, default=1.5, help="m/s of the eval opponent")
-    ap.add_argument("--fused", action="store_true",
-                    help="run each chunk as ONE jitted scan of updates (rollout_s / update_s "
-                         "then come from a separate measurement at the end)")
-    ap.add_argument("--no-timing", action="store_true",
-                    help="with --fused: skip the end-of-run rollout/update measurement")
-    ap.add_argument("--max-updates", type=int, default=None,
-                    help="stop (with a checkpoint) after this many updates in this invocation")
-    ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
-    ap.add_argument("--no-plot", action="store_true")
-    return ap.parse_args(argv)
+    return build_parser().parse_args(argv)
+
+
+def init_distributed(args) -> bool:
+    """jax.distributed.initialize when asked (flag or environment); True if it was called."""
+    env = os.environ
+    coord = args.coordinator or env.get("JAX_COORDINATOR_ADDRESS")
+    if not (args.distributed or coord):
+        return False
+    kw = {}
+    if coord:
+        kw["coordinator_address"] = coord
+    n = args.num_processes if args.num_processes is not None else env.get("JAX_NUM_PROCESSES")
+    i = args.process_id if args.process_id is not None else env.get("JAX_PROCESS_ID")
+    if n is not None:
+        kw["num_processes"] = int(n)
+    if i is not None:
+        kw["process_id"] = int(i)
+    jax.distributed.initialize(**kw)
+    return True
+
+
+def _load_config_file(path: str) -> Config:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "config.json"
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"--config {path}: no such file") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"--config {p}: not a readable JSON config ({e})") from None
+    if isinstance(d, dict) and "config" in d and "format_version" in d:
+        d = d["config"]  # a checkpoint's meta.json
+    if not isinstance(d, dict):
+        raise ConfigError(f"--config {p}: expected a JSON object of Config fields")
+    return Config.from_dict(d)
 
 
 def build_config(args):
+    """(Config, checkpoint dir to resume or None, its meta or None); raises ConfigError /
+    CheckpointError."""
     over = parse_overrides(args.overrides)
     if args.resume:
+        if args.config or args.preset:
+            raise ConfigError("--resume takes its config from the checkpoint; drop --config / "
+                              "--preset")
         cdir = _ckpt_dir(Path(args.resume))
         meta = ckpt.load_meta(cdir)
         bad = [k for k in over if k not in ckpt.RESUME_MUTABLE]
         if bad or args.track:
             raise ConfigError(f"on --resume only {ckpt.RESUME_MUTABLE} may be overridden, got "
                               f"{bad + (['track'] if args.track else [])}")
-        return Config.from_dict(meta["config"]).replace(**over), cdir
+        return Config.from_dict(meta["config"]).replace(**over), cdir, meta
     if args.track:
         over["track"] = tuple(args.track)
-    return Config.preset(args.preset, **over), None
+    if args.config:
+        if args.preset:
+            raise ConfigError("give either --config or --preset, not both")
+        return _load_config_file(args.config).replace(**over), None, None
+    return Config.preset(args.preset or "quick", **over), None, None
 
 
 def _ckpt_dir(p: Path) -> Path:
     return p if (p / ckpt.META_FILE).is_file() else p / "checkpoint"
 
 
-def write_rows(path: Path, rows: list[dict], keep_until: int | None = None):
-    """Append metric rows to a CSV (rewritten atomically; rows past keep_until dropped)."""
-    old = []
-    if path.is_file() and path.stat().st_size:
-        with path.open() as f:
-            old = list(csv.DictReader(f))
-    if keep_until is not None:
-        old = [r for r in old if int(r["update"]) <= keep_until]
-    cols = list(dict.fromkeys([k for r in old[:1] + rows for k in r]))
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        w.writerows(old + rows)
-    os.replace(tmp, path)
+def plot_curves(csv_path: Path, png_path: Path) -> Path | None:
+    """curves.png of the metrics CSV (jaxrace.eval.plots.plot_training_curves)."""
+    from jaxrace.eval.plots import plot_training_curves
 
-
-def plot_curves(csv_path: Path, png_path: Path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with csv_path.open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return
-    x = np.array([float(r["agent_steps"]) for r in rows])
-    panels = [("return", "episode return (car 0)"), ("laps", "laps / episode"),
-              (("ahead", "pp_ahead"), "ends ahead (all / vs scripted)"),
-              (("collisions", "crash", "pp_collisions"), "collision rate"),
-              ("overtakes", "overtakes / episode"), (("entropy",), "policy entropy"),
-              (("v_loss",), "value loss"), (("approx_kl", "clip_frac"), "KL / clip fraction")]
-    fig, axes = plt.subplots(2, 4, figsize=(16, 7))
-    for ax, (keys, title) in zip(axes.flat, panels):
-        for k in (keys,) if isinstance(keys, str) else keys:
-            if k not in rows[0]:
-                continue
-            y = np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows])
-            ok = np.isfinite(y)
-            if ok.any():
-                ax.plot(x[ok], y[ok], lw=0.8, alpha=0.4)
-                win = max(1, len(y) // 30)
-                ys = np.convolve(np.where(ok, y, 0), np.ones(win), "same") / np.maximum(
-                    np.convolve(ok.astype(float), np.ones(win), "same"), 1)
-                ax.plot(x, ys, label=k)
-        ax.set_title(title)
-        ax.set_xlabel("agent steps")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=90)
-    plt.close(fig)
+    if not runs.read_rows(csv_path):
+        return None
+    return plot_training_curves(csv_path, png_path)
 
 
 def measure_phases(ppo, state, reps: int = 3) -> dict:
@@ -167,7 +224,7 @@ def measure_phases(ppo, state, reps: int = 3) -> dict:
 def _set_horizon(state, updates: int):
     """The state with its LR-anneal horizon (a traced HyperParams leaf) set to `updates`."""
     leaf = state.hparams.anneal_updates
-    new = jax.device_put(np.float32(updates), leaf.sharding)
+    new = ckpt.put_global(np.float32(updates), leaf.sharding)
     return state.replace(hparams=state.hparams.replace(anneal_updates=new))
 
 
@@ -180,42 +237,109 @@ def final_return(rows: list[dict]) -> float | None:
     return float(np.mean(tail))
 
 
+def _chunk_score(m: dict, metric: str) -> float | None:
+    v = np.asarray(m[metric], np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None
+
+
+def _end_of_run_eval(args):
+    """fn(cfg, tracks, track_data, params, obs_norm) -> summary dict for --eval EPISODES."""
+    from jaxrace.eval.evaluate import evaluate_params
+
+    def run(cfg, tracks, track_data, params, obs_norm):
+        return evaluate_params(cfg, params, obs_norm, episodes=args.eval,
+                               max_time=args.eval_time,
+                               opponent=f"pure_pursuit:{args.eval_speed:g}",
+                               seed=cfg.seed + 12345)
+
+    return run
+
+
+def _default_out(args, resume_dir) -> Path:
+    if args.out:
+        return Path(args.out)
+    if resume_dir:
+        return resume_dir.parent
+    return Path("runs") / f"{args.preset or 'quick'}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+@cli_main
 def main(argv=None) -> int:
     args = parse_args(argv)
+    init_distributed(args)
     enable_compilation_cache()
-    try:
-        cfg, resume_dir = build_config(args)
-    except (ConfigError, ckpt.CheckpointError) as e:
-        log(f"error: {e}")
-        return 2
-    from jaxrace.tracks.registry import load_trackset
-    from jaxrace.train.ppo import PPO, make_evaluate, summarize_eval
+    cfg, resume_dir, meta = build_config(args)
+    if args.print_config:
+        print(json.dumps(cfg.to_dict(), indent=1), flush=True)
+        return 0
+    if args.keep_last < 0:
+        raise ConfigError(f"--keep-last must be >= 0, got {args.keep_last}")
+    from jaxrace.train.logging import MetricsLogger, parse_backends
 
-    out = Path(args.out) if args.out else (
-        resume_dir.parent if resume_dir else Path("runs") / f"{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    backends = parse_backends(args.log)
+    out = _default_out(args, resume_dir)
+    writer = runs.is_writer()
+    into_same = resume_dir is not None and out.resolve() == resume_dir.parent.resolve()
+    # checks first: the folder, the tracks, the checkpoint; nothing is written before they pass
+    if writer and runs.has_run(out) and not (into_same or args.overwrite):
+        runs.claim(out, resume=False, overwrite=False)  # raises RunError naming the fix
+    from jaxrace.tracks.registry import load_trackset
+    from jaxrace.train.ppo import PPO
+
+    evaluate = _end_of_run_eval(args) if args.eval else None
     tracks, track_data = load_trackset(list(cfg.track))
     ppo = PPO(cfg, tracks)
-    csv_path, ck_path = out / "metrics.csv", out / "checkpoint"
     t_start = time.perf_counter()
     if resume_dir:
         state, meta = ckpt.restore(resume_dir, ppo)
         log(f"resumed {resume_dir} at update {meta['update']}")
-        if resume_dir.parent != out and (resume_dir.parent / "metrics.csv").is_file():
-            csv_path.write_text((resume_dir.parent / "metrics.csv").read_text())
-        write_rows(csv_path, [], keep_until=meta["update"])
-        if cfg.num_updates != meta["config"]["num_updates"]:  # extended: anneal to the new end
-            state = _set_horizon(state, cfg.num_updates)
     else:
         state = jax.jit(ppo.init)(jax.random.PRNGKey(cfg.seed))
-        if csv_path.exists():
-            csv_path.unlink()
-    done = int(np.asarray(state.update))
+    done = int(ckpt.host_copy(state.update))
+    # the planned end: the saved one on resume (a budgeted run's fitted end), unless num_updates
+    # was changed, which re-targets the anneal and the end
+    planned = cfg.num_updates
+    if resume_dir:
+        saved_n = meta["config"]["num_updates"]
+        if cfg.num_updates != saved_n:
+            state = _set_horizon(state, cfg.num_updates)
+        else:
+            planned = int(meta.get("planned_updates",
+                                   round(float(ckpt.host_copy(state.hparams.anneal_updates)))))
+    if args.keep_best:
+        names = jax.eval_shape(lambda s: ppo.train_chunk(s, 1), state)[1]
+        if args.keep_best not in names:
+            raise ConfigError(f"--keep-best {args.keep_best!r} is not a training metric; "
+                              f"choose from {sorted(names)}")
+    lock = runs.claim(out, resume=into_same, overwrite=args.overwrite) if writer else None
+    logger = None
+    try:
+        csv_path, ck_path = out / "metrics.csv", out / "checkpoint"
+        if writer:
+            runs.write_config(out, cfg)
+            if resume_dir:
+                src = resume_dir.parent / "metrics.csv"
+                if not into_same and src.is_file():
+                    csv_path.write_text(src.read_text())
+                runs.truncate_rows(csv_path, meta["update"])
+            logger = MetricsLogger(out, backends, config=cfg, resume_update=done,
+                                   agent_steps_per_update=cfg.agent_steps_per_update)
+        return _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir, out,
+                      csv_path, ck_path, logger, writer, t_start, evaluate)
+    finally:
+        if logger is not None:
+            logger.close()
+        if lock is not None:
+            lock.release()
+
+
+def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir, out, csv_path,
+           ck_path, logger, writer, t_start, evaluate) -> int:
     agent_steps = cfg.agent_steps_per_update
-    log(f"config {args.preset}: {cfg.num_envs} envs x {cfg.num_agents} cars x {cfg.num_steps} "
-        f"steps, {cfg.num_updates} updates, env split (scripted, pool, self) per device "
-        f"{cfg.env_split()}, devices {cfg.num_devices}")
+    log(f"config {args.preset or 'quick'}: {cfg.num_envs} envs x {cfg.num_agents} cars x "
+        f"{cfg.num_steps} steps, {planned} updates, env split (scripted, pool, self) per device "
+        f"{cfg.env_split()}, devices {cfg.num_devices}, processes {jax.process_count()}")
 
     t0 = time.perf_counter()
     phase_s = {"rollout": 0.0, "learn": 0.0}
@@ -223,7 +347,7 @@ def main(argv=None) -> int:
     if args.fused:  # one program of k updates per call
         chunk_jit = jax.jit(ppo.train_chunk, static_argnums=1)
         compiled = {}
-        k0 = min(cfg.chunk_updates, max(cfg.num_updates - done, 1))
+        k0 = min(cfg.chunk_updates, max(planned - done, 1))
         compiled[k0] = chunk_jit.lower(state, k0).compile()
 
         def run_chunk(state, k):
@@ -231,7 +355,8 @@ def main(argv=None) -> int:
                 t_c = time.perf_counter()
                 compiled[k] = chunk_jit.lower(state, k).compile()
                 late_compile_s[0] += time.perf_counter() - t_c
-            return compiled[k](state)
+            new, m = compiled[k](state)
+            return new, ckpt.host_copy(m)
     else:  # rollout and learning as two programs, timed apart, k of each per chunk
         ro, le = ppo.timing_fns()
         ro_c = jax.jit(ro).lower(state).compile()
@@ -247,21 +372,21 @@ def main(argv=None) -> int:
                 phase_s["rollout"] += t_b - t_a
                 phase_s["learn"] += time.perf_counter() - t_b
                 ms.append(m)
-            return state, jax.tree.map(lambda *x: np.stack(x), *jax.device_get(ms))
+            return state, jax.tree.map(lambda *x: np.stack(x), *ckpt.host_copy(ms))
     compile_s = time.perf_counter() - t0
     log(f"compiled in {compile_s:.1f} s")
 
+    stop_at = planned if args.max_updates is None else min(planned, done + args.max_updates)
     bar = None
-    if not args.no_progress:
+    if not args.no_progress and writer:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.num_updates, initial=done, unit="upd", dynamic_ncols=True,
-                   file=sys.stderr)
+        bar = tqdm(total=planned, initial=done, unit="upd", dynamic_ncols=True, file=sys.stderr)
     run_s, interrupted, nonfinite, last = 0.0, False, None, {}
     rows_all: list[dict] = []
     saved_phase = dict(phase_s)
-    stop_at = cfg.num_updates if args.max_updates is None else min(
-        cfg.num_updates, done + args.max_updates)
+    chunks_done = 0
+    plot_png = None if args.no_plot else out / "curves.png"
     # First Ctrl-C: finish the running chunk, save, exit. A second one aborts that chunk.
     stop = {"requested": False}
 
@@ -270,6 +395,18 @@ def main(argv=None) -> int:
             raise KeyboardInterrupt
         stop["requested"] = True
         log("\nCtrl-C: stopping after the current chunk (Ctrl-C again to stop now)")
+
+    def save(extra=None):
+        ckpt.save_checkpoint(ck_path, state, cfg, {"planned_updates": planned,
+                                                   "wall_s": time.perf_counter() - t_start,
+                                                   **(extra or {})})
+
+    def refresh_plot():
+        if writer and plot_png is not None:
+            try:
+                plot_curves(csv_path, plot_png)
+            except (OSError, ValueError, RuntimeError) as e:
+                log(f"plot failed: {e}")
 
     budget = cfg.max_minutes * 60.0 if (cfg.max_minutes > 0 and not resume_dir) else 0.0
     prev_handler = signal.signal(signal.SIGINT, on_sigint)
@@ -280,7 +417,6 @@ def main(argv=None) -> int:
             saved_phase = dict(phase_s)
             c0 = late_compile_s[0]
             new_state, m = run_chunk(state, k)
-            m = jax.device_get(m)
             dt = time.perf_counter() - t0 - (late_compile_s[0] - c0)
             bad = ~(np.isfinite(m["loss"]) & np.isfinite(m["grad_norm"]))
             if bad.any():
@@ -296,21 +432,30 @@ def main(argv=None) -> int:
                        "wall_s": round(time.perf_counter() - t_start, 3)}
                 row.update({key: float(v[i]) for key, v in m.items()})
                 rows.append(row)
-            write_rows(csv_path, rows)
+            if logger is not None:
+                logger.write(rows)
             run_s += dt
             state, done = new_state, done + k
             rows_all += rows
+            chunks_done += 1
             if budget and len(rows_all) == k:  # fix the horizon from the measured speed
-                left = budget - (time.perf_counter() - t_start) - (90.0 if args.eval else 15.0)
-                fit = done + max(int(left / (dt / k)), 0)
-                if fit < stop_at:
-                    stop_at = fit
-                    state = _set_horizon(state, stop_at)
+                fit = runs.budget_stop(budget, time.perf_counter() - t_start, dt / k, done,
+                                       planned, 90.0 if args.eval else 15.0)
+                if fit < planned:
+                    planned = fit
+                    stop_at = min(stop_at, planned)
+                    state = _set_horizon(state, planned)
                     log(f"\nmax_minutes={cfg.max_minutes}: training ends (LR annealed) at update "
-                        f"{stop_at}")
+                        f"{planned}")
                     if bar is not None:
-                        bar.total = stop_at
-            ckpt.save_checkpoint(ck_path, state, cfg, {"wall_s": time.perf_counter() - t_start})
+                        bar.total = planned
+            save()
+            if writer and (args.keep_last or args.keep_best):
+                score = _chunk_score(m, args.keep_best) if args.keep_best else None
+                ckpt.keep_checkpoints(ck_path, args.keep_last, score, args.keep_best,
+                                      higher_is_better=args.keep_best not in LOWER_IS_BETTER)
+            if args.plot_every and chunks_done % args.plot_every == 0:
+                refresh_plot()
             for key in LIVE_KEYS:
                 vals = m[key][np.isfinite(m[key])]
                 if vals.size:
@@ -330,41 +475,39 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGINT, prev_handler)
     if stop["requested"] and nonfinite is None and done < stop_at:
         interrupted = True
-        done = int(np.asarray(state.update))
+        done = int(ckpt.host_copy(state.update))
         rows_all = [r for r in rows_all if r["update"] <= done]
         if bar is not None:
             bar.close()
             bar = None
         log(f"interrupted: saving the state after update {done}")
-        ckpt.save_checkpoint(ck_path, state, cfg, {"interrupted": True})
+        save({"interrupted": True})
     if bar is not None:
         bar.close()
-    if not ck_path.exists():  # e.g. non-finite in the very first chunk
-        ckpt.save_checkpoint(ck_path, state, cfg)
+    if not (ck_path / ckpt.META_FILE).is_file():  # e.g. non-finite in the very first chunk
+        save()
     result = {
         "preset": args.preset, "updates": done, "agent_steps": done * agent_steps,
+        "planned_updates": planned,
         "agent_steps_per_s": None, "rollout_s": None, "update_s": None,
         "train_run_s": round(run_s, 3), "compile_s": round(compile_s + late_compile_s[0], 3),
         "final_return": None, "checkpoint": str(ck_path), "metrics_csv": str(csv_path),
         "interrupted": interrupted, "nonfinite_update": nonfinite,
+        "processes": jax.process_count(),
     }
     n_run = len(rows_all)
     if n_run and run_s > 0:
         result["agent_steps_per_s"] = round(n_run * agent_steps / run_s, 1)
     if csv_path.is_file():
-        with csv_path.open() as f:
-            result["final_return"] = final_return(list(csv.DictReader(f)))
+        result["final_return"] = final_return(runs.read_rows(csv_path))
         for key in ("ahead", "pp_ahead", "collisions", "laps", "lap_time"):
             tail = [r[key] for r in rows_all[-max(1, n_run // 10):] if key in r]
             vals = [v for v in tail if math.isfinite(v)]
             if vals:
                 result[f"final_{key}"] = round(float(np.mean(vals)), 4)
-        if not args.no_plot and not interrupted:
-            try:
-                plot_curves(csv_path, out / "curves.png")
-                result["plot"] = str(out / "curves.png")
-            except Exception as e:
-                log(f"plot failed: {e}")
+        refresh_plot()  # also on interrupt
+        if plot_png is not None and plot_png.is_file():
+            result["plot"] = str(plot_png)
     if not args.fused and n_run:
         result["rollout_s"] = round(phase_s["rollout"], 3)
         result["update_s"] = round(phase_s["learn"], 3)
@@ -375,12 +518,9 @@ def main(argv=None) -> int:
         result["rollout_s"] = round(run_s * frac, 3)
         result["update_s"] = round(run_s * (1 - frac), 3)
         result.update({k: round(v, 5) for k, v in ph.items()})
-    if args.eval and not interrupted and nonfinite is None:
-        ev = make_evaluate(cfg, tracks, num_envs=args.eval, max_time=args.eval_time,
-                           opp_speed=args.eval_speed)
-        rec = jax.jit(ev)(state.params, state.obs_norm, jax.random.PRNGKey(cfg.seed + 12345))
-        result["eval"] = summarize_eval(jax.device_get(rec),
-                                        track_data[0].lap_time_at_cap(cfg.speed_max))
+    if evaluate is not None and not interrupted and nonfinite is None and writer:
+        params, norm = ckpt.host_copy((state.params, state.obs_norm))
+        result["eval"] = evaluate(cfg, tracks, track_data, params, norm)
     result["wall_s"] = round(time.perf_counter() - t_start, 3)
     print(json.dumps(result), flush=True)
     if interrupted:

@@ -10,7 +10,10 @@ A checkpoint is a directory:
   and any ``extra`` fields (the train script adds timing and metrics rows written so far).
 
 Writes are atomic (a temporary sibling directory renamed into place), so an interrupted save
-never destroys the previous checkpoint. `restore` checks the format and observation versions and
+never destroys the previous checkpoint. Sharded states (several devices or hosts) are gathered
+to the host (`host_copy`, a collective: every process calls `save_checkpoint`) and only process
+0 writes; `restore` places the loaded arrays back on the mesh (`put_global`), on every host.
+`keep_checkpoints` adds keep-last-N snapshots and a keep-best copy beside a run's checkpoint. `restore` checks the format and observation versions and
 that the saved config matches the one given (except fields in `RESUME_MUTABLE`), raising
 CheckpointError with the differing fields; leaf shapes and dtypes are checked too.
 """
@@ -35,8 +38,11 @@ __all__ = [
     "RESUME_MUTABLE",
     "CheckpointError",
     "check_config",
+    "host_copy",
+    "keep_checkpoints",
     "load_meta",
     "load_raw",
+    "put_global",
     "restore",
     "save_checkpoint",
 ]
@@ -53,11 +59,50 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, corrupt or incompatible with this code / config."""
 
 
+def host_copy(tree):
+    """numpy copy of a pytree of (possibly sharded, possibly multi-host) jax arrays.
+
+    Fully addressable arrays are fetched directly, replicated ones from a local shard; arrays
+    sharded over other hosts' devices are all-gathered (a collective: call it in every process).
+    """
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if not isinstance(x, jax.Array):
+            return np.asarray(x)
+        if x.is_fully_addressable:
+            return np.asarray(jax.device_get(x))
+        if x.sharding.is_fully_replicated:
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+    return jax.tree.map(one, tree)
+
+
+def put_global(tree, shardings):
+    """Place host numpy leaves on `shardings` (a matching tree of NamedSharding), also when the
+    mesh spans several hosts (each process supplies its own shards)."""
+
+    def one(x, sh):
+        x = np.asarray(x)
+        if sh.is_fully_addressable:
+            return jax.device_put(x, sh)
+        return jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx])
+
+    return jax.tree.map(one, tree, shardings)
+
+
 def save_checkpoint(directory, state, config: Config, extra: dict | None = None) -> Path:
-    """Write `state` (a TrainState, possibly sharded) and metadata to `directory` atomically."""
+    """Write `state` (a TrainState, possibly sharded) and metadata to `directory` atomically.
+
+    Every process of a multi-host run must call it (the gather is a collective); only process
+    0 writes.
+    """
     directory = Path(directory)
+    host = host_copy(state)
+    if jax.process_index() != 0:
+        return directory
     directory.parent.mkdir(parents=True, exist_ok=True)
-    host = jax.device_get(state)
     blob = serialization.msgpack_serialize(serialization.to_state_dict(host))
     meta = {
         "format_version": FORMAT_VERSION,
@@ -166,5 +211,52 @@ def restore(directory, ppo, check: bool = True):
         out.append(s)
     state = jax.tree.unflatten(treedef, out)
     sh = ppo.state_shardings()
-    state = jax.device_put(state, sh) if sh is not None else jax.device_put(state)
+    state = put_global(state, sh) if sh is not None else jax.device_put(state)
     return state, meta
+
+
+def _copy_checkpoint(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(src, tmp)
+    if dst.exists():
+        shutil.rmtree(dst)
+    tmp.rename(dst)
+
+
+def keep_checkpoints(checkpoint, keep_last: int = 0, score: float | None = None,
+                     metric: str | None = None, higher_is_better: bool = True) -> dict:
+    """Snapshots of a just-written `checkpoint` dir in ``checkpoints/`` beside it.
+
+    keep_last > 0: a copy ``checkpoints/update_XXXXXXX`` per call, the `keep_last` newest kept.
+    score (of `metric`, finite): copied to ``checkpoints/best`` when it beats the best so far
+    (read back from best/meta.json, so a resumed run keeps its best). Returns what was written.
+    Call it in process 0 only.
+    """
+    checkpoint = Path(checkpoint)
+    root = checkpoint.parent / "checkpoints"
+    out: dict = {}
+    meta = load_meta(checkpoint)
+    if keep_last > 0:
+        root.mkdir(parents=True, exist_ok=True)
+        snap = root / f"update_{int(meta['update']):07d}"
+        _copy_checkpoint(checkpoint, snap)
+        snaps = sorted(p for p in root.glob("update_*") if p.is_dir())
+        for old in snaps[:-keep_last]:
+            shutil.rmtree(old)
+        out["snapshot"] = str(snap)
+    if score is not None and np.isfinite(score):
+        best = root / "best"
+        prev = None
+        if (best / META_FILE).is_file():
+            prev = json.loads((best / META_FILE).read_text()).get("best_score")
+        better = prev is None or (score > prev if higher_is_better else score < prev)
+        if better:
+            root.mkdir(parents=True, exist_ok=True)
+            _copy_checkpoint(checkpoint, best)
+            m = json.loads((best / META_FILE).read_text())
+            m.update(best_metric=metric, best_score=float(score))
+            (best / META_FILE).write_text(json.dumps(m, indent=1, default=_json_default))
+            out["best"] = str(best)
+    return out
