@@ -5,11 +5,22 @@
     steer, speed = driver.step(ranges, ego_pose, ego_vel)        # rad, m/s
 
 Modules: `policy` (the exported file and its numpy forward), `observation` (the env's
-observation from raw measurements, sensor-fault checks), `driver` (policy + builder). Imports
-numpy and the numpy-only jaxrace modules only; runs on Python 3.8-3.12.
+observation from raw measurements, sensor-fault checks), `driver` (policy + builder),
+`controller` (the ROS node's logic without ROS: watchdogs, opponent estimator, clipping),
+`bundle` (a self-contained copy of this runtime for the car). Imports numpy and the
+numpy-only jaxrace modules only; runs on Python 3.8-3.12.
 """
+from jaxrace.car.controller import CarController, ControllerConfig
 from jaxrace.car.driver import Driver
 from jaxrace.car.observation import ObservationBuilder, SensorFault
 from jaxrace.car.policy import Policy, PolicyFormatError
 
-__all__ = ["Driver", "ObservationBuilder", "Policy", "PolicyFormatError", "SensorFault"]
+__all__ = [
+    "CarController",
+    "ControllerConfig",
+    "Driver",
+    "ObservationBuilder",
+    "Policy",
+    "PolicyFormatError",
+    "SensorFault",
+]
