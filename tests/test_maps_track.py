@@ -172,3 +172,43 @@ def test_stack_and_lookup(tmp_path):
         assert np.allclose(got, d[rows, cols])
     # outside the map reads as obstacle
     assert float(distance_at(ts, jnp.int32(0), jnp.array([-50.0, -50.0]))) == 0.0
+
+
+def test_map_size_sanity_bounds(tmp_path, monkeypatch):
+    import jaxrace.tracks.maps as maps
+
+    with pytest.raises(MapError, match="coarser"):
+        load_map(_write_map(tmp_path, _box_image(), name="coarse", resolution=50.0))
+    monkeypatch.setattr(maps, "MAX_MAP_CELLS", 40 * 60 - 1)
+    with pytest.raises(MapError, match="cells"):
+        load_map(_write_map(tmp_path, _box_image(40, 60), name="big"))
+
+
+def test_track_cache_keys_on_every_input(tmp_path, monkeypatch):
+    from conftest import make_ring_track
+
+    from jaxrace.curves import signed_area
+    from jaxrace.tracks.formats import write_centerline_csv
+    from jaxrace.tracks.registry import _cache_dir, load_track
+
+    monkeypatch.setenv("JAXRACE_CACHE", str(tmp_path / "cache"))
+    y = make_ring_track(tmp_path / "ring", radius=4.0, width=2.0)
+    (y.parent / "ring_raceline.csv").unlink()  # the raceline is made from the centerline CSV
+    center = y.parent / "ring_centerline.csv"
+    a = load_track(y, num_points=128)
+    assert signed_area(a.line[:, 1:3]) > 0  # counter-clockwise like the CSV
+    # reversing the centerline CSV (driving direction) must rebuild, not reuse the old line
+    c = read_centerline_csv(center)
+    write_centerline_csv(center, c[::-1][:, [0, 1, 3, 2]])
+    b = load_track(y, num_points=128)
+    assert signed_area(b.line[:, 1:3]) < 0
+    assert len(list((tmp_path / "cache" / "tracks").iterdir())) == 2
+    # every input and the settings are in the key
+    m = load_map(y)
+    base = _cache_dir(y, m, [center], {"binarize": "ros", "raceline_kwargs": {}})
+    assert base == _cache_dir(y, m, [center], {"raceline_kwargs": {}, "binarize": "ros"})
+    assert base != _cache_dir(y, m, [center], {"binarize": "gym", "raceline_kwargs": {}})
+    assert base != _cache_dir(y, m, [center], {"binarize": "ros", "raceline_kwargs": {"margin": 0.1}})
+    assert base != _cache_dir(y, m, [None], {"binarize": "ros", "raceline_kwargs": {}})
+    (y.parent / "ring_map.yaml").write_text(y.read_text() + "# edited\n")
+    assert base != _cache_dir(y, m, [center], {"binarize": "ros", "raceline_kwargs": {}})

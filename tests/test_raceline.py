@@ -190,3 +190,65 @@ def test_spielberg_quality_matches_shipped():
     assert res.min_wall_clearance_m >= 0
     assert np.min(wall_clearance(res.raceline[:, 1:3], m)) >= CAR_WIDTH / 2
     assert res.solve_s < 30
+
+
+def figure8_centerline(n=200, scale=6.0, half_width=0.6):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([scale * np.sin(t), scale * np.sin(t) * np.cos(t), np.full(n, half_width),
+                            np.full(n, half_width)])
+
+
+def test_refuses_self_intersecting_centerline():
+    with pytest.raises(RacelineError, match="crosses itself"):
+        min_curvature_raceline(figure8_centerline())
+    c = ring(5.0, 2.0)
+    c[[100, 101]] = c[[101, 100]]  # two points out of driving order
+    with pytest.raises(RacelineError, match="crosses itself"):
+        min_curvature_raceline(c)
+
+
+@pytest.mark.parametrize("kw", [dict(step=0.0), dict(step=-1.0), dict(spacing=0.0), dict(step=float("nan"))])
+def test_refuses_non_positive_steps(kw):
+    name = next(iter(kw))
+    with pytest.raises(RacelineError, match=f"{name} must be a positive length"):
+        min_curvature_raceline(ring(5.0, 2.0), **kw)
+
+
+def test_diverging_iteration_stops_with_an_error():
+    from jaxrace.curves import right_normals
+    from jaxrace.tracks.raceline import Reference, bounds_from_widths, min_curvature_line
+
+    # a reference whose points are out of order (the corridor folds): the IQP cannot converge
+    a = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    p = np.stack([6 * np.cos(a), 4 * np.sin(a)], 1)
+    for i in np.random.default_rng(0).choice(119, 4, replace=False):
+        p[[i, (i + 1) % 120]] = p[[(i + 1) % 120, i]]
+    h = float(np.mean(np.hypot(*np.diff(np.vstack([p, p[:1]]), axis=0).T)))
+    ref = Reference(p=p, n=right_normals(p), w_right=np.ones(120), w_left=np.ones(120), h=h)
+    lo, hi = bounds_from_widths(ref, 0.2)
+    with pytest.raises(RacelineError, match="diverged.*curvature model"):
+        min_curvature_line(ref, lo, hi, max_iter=6)
+    with pytest.raises(RacelineError, match="diverged.*grew"):
+        min_curvature_line(ref, lo, hi, max_iter=6, max_growth=1.05)
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxrace-raceline: error: ")
+    return err[0]
+
+
+def test_cli_refuses_figure8_and_bad_steps(tmp_path, capsys):
+    from jaxrace.cli import raceline as cli
+    from jaxrace.tracks.formats import write_centerline_csv
+
+    f8 = tmp_path / "eight_centerline.csv"
+    write_centerline_csv(f8, figure8_centerline())
+    assert cli.main([str(f8), "--out", str(tmp_path / "a.csv")]) == 2
+    assert "crosses itself" in _one_error_line(capsys)
+    ok = tmp_path / "ring_centerline.csv"
+    write_centerline_csv(ok, ring(5.0, 2.0, n=100))
+    for step in ("-1", "0"):
+        assert cli.main([str(ok), "--out", str(tmp_path / "b.csv"), "--step", step]) == 2
+        assert "step must be a positive length" in _one_error_line(capsys)
+    assert not (tmp_path / "a.csv").exists() and not (tmp_path / "b.csv").exists()

@@ -1,6 +1,6 @@
 """Minimum-curvature raceline with speed profile from a map yaml or a centerline CSV.
 
-    python scripts/make_raceline.py MAP.yaml|CENTERLINE.csv --out RACELINE.csv \
+    jaxrace-raceline MAP.yaml|CENTERLINE.csv --out RACELINE.csv \
         [--v-max 8 --ax-max 8 --ay-max 10 --a-brake-max 8 --ax-speed-slope 0.5 --drag 0.02416 \
          --exponent 1 --width 0.31 --margin 0.05 --spacing 0.25 --step 0.2 --kappa-max K \
          --plot PNG --centerline-out CSV]
@@ -9,10 +9,12 @@ Input: a map yaml uses the centerline CSV next to it (X_map.yaml -> X_centerline
 is one, else extracts the centerline from the map. A centerline CSV uses the map next to it
 (X_centerline.csv -> X_map.yaml) if there is one for the walls and the clearance, else its widths.
 The defaults of the limits reproduce the shipped f1tenth_racetracks speed profiles (see
-jaxrace.raceline.VehicleLimits; accelerations in m/s^2, --ax-max / --a-brake-max at standstill).
+jaxrace.tracks.raceline.VehicleLimits; accelerations in m/s^2, --ax-max / --a-brake-max at standstill).
 The last line printed is one JSON object: lap_length_m, max_curvature, lap_time_s,
 min_wall_clearance_m (wall distance minus half the car width), solve_s (input read to CSV
-written), plus centerline_source, map, iterations, points.
+written), plus centerline_source, map, iterations, points. Bad input (a map, CSV or centerline
+that cannot make a raceline: a self-intersecting loop, a non-positive --step or --spacing, a
+diverging iteration) prints one line `jaxrace-raceline: error: ...` and exits 2.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import time
 from pathlib import Path
 
 from jaxrace.tracks.raceline import VehicleLimits
+from jaxrace.vehicle import CAR_WIDTH
 
 _D = VehicleLimits()
 
@@ -60,7 +63,7 @@ def main(argv=None) -> int:
                     help="longitudinal capacity loss per m/s [m/s^2 / (m/s)]")
     ap.add_argument("--drag", type=float, default=_D.drag, help="drag decel coefficient [1/m] (a = drag v^2)")
     ap.add_argument("--exponent", type=float, default=_D.exponent, help="friction shape, 1 diamond .. 2 ellipse")
-    ap.add_argument("--width", type=float, default=0.31, help="vehicle width [m]")
+    ap.add_argument("--width", type=float, default=CAR_WIDTH, help="vehicle width [m]")
     ap.add_argument("--margin", type=float, default=0.05, help="extra wall clearance [m]")
     ap.add_argument("--spacing", type=float, default=0.25, help="optimisation point spacing [m]")
     ap.add_argument("--step", type=float, default=0.2, help="output point spacing [m]")
@@ -120,7 +123,7 @@ def main(argv=None) -> int:
             plot_raceline(args.plot, res.raceline, occ, centerline,
                           title=f"{inp.stem}: lap {res.lap_time_s:.2f} s, {res.length_m:.1f} m")
     except (MapError, CsvError, CenterlineError, RacelineError, ValueError) as e:
-        print(f"make_raceline: error: {e}", file=sys.stderr)
+        print(f"jaxrace-raceline: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     out = res.summary()
     out.update(solve_s=round(solve_s, 3), optimise_s=round(res.solve_s, 3), centerline_source=source,

@@ -20,7 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MapError", "OccupancyMap", "distance_field", "load_map"]
+__all__ = ["MAX_MAP_CELLS", "MAX_RESOLUTION", "MapError", "OccupancyMap", "distance_field", "load_map"]
+
+# Sanity bounds: F1TENTH maps are 0.02-0.1 m/cell and at most a few thousand cells a side. A
+# coarser map cannot show a 1 m corridor, and the track tools sample it at centimetre steps
+# over its extent in metres (a 50 m/cell map would make them allocate tens of GiB).
+MAX_MAP_CELLS = 8192 * 8192  # cells (H * W)
+MAX_RESOLUTION = 1.0  # m per cell
 
 
 class MapError(ValueError):
@@ -97,6 +103,10 @@ def _image_values(img_path: Path) -> np.ndarray:
         raise MapError(f"map image not found: {img_path}")
     try:
         with Image.open(img_path) as im:
+            w, h = im.size
+            if w * h > MAX_MAP_CELLS:
+                raise MapError(f"map image {img_path} is {w} x {h} = {w * h} cells; more than the "
+                               f"{MAX_MAP_CELLS} a track map may have")
             im.load()
             mode = im.mode
             if mode == "P":
@@ -117,7 +127,7 @@ def _image_values(img_path: Path) -> np.ndarray:
                 arr = arr / top
             else:
                 raise MapError(f"map image {img_path} has unsupported mode {mode!r}")
-    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+    except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as e:
         raise MapError(f"map image {img_path} cannot be read: {e}") from e
     if arr.ndim != 2 or arr.size == 0:
         raise MapError(f"map image {img_path} has no 2-D pixel data (shape {arr.shape})")
@@ -138,6 +148,9 @@ def load_map(yaml_path: str | Path, binarize: str = "ros") -> OccupancyMap:
         raise MapError(f"map yaml {yaml_path}: resolution {meta['resolution']!r} is not a number") from e
     if not np.isfinite(res) or res <= 0:
         raise MapError(f"map yaml {yaml_path}: resolution must be positive, got {res}")
+    if res > MAX_RESOLUTION:
+        raise MapError(f"map yaml {yaml_path}: resolution {res} m/cell is coarser than {MAX_RESOLUTION} "
+                       "m/cell (F1TENTH maps are 0.02-0.1 m/cell); is it in metres per cell?")
     origin = meta["origin"]
     try:
         origin = [float(v) for v in origin]
