@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from jaxrace.perception import camera as C
-from jaxrace.perception import lidar_detect as D
+from jaxrace.perception import camera, events, lidar_detect
 
 INC = math.radians(0.25)
 AMIN = -math.radians(135.0)
@@ -57,7 +56,7 @@ def test_box_pose_recovered(criterion, dist, bearing):
     cx, cy = dist * math.cos(bearing), dist * math.sin(bearing)
     for seed in range(3):
         ranges = _raycast(_segments_of_box(cx, cy, yaw), seed=seed * 100 + int(dist * 10))
-        dets = D.detect_cars(ranges, AMIN, INC, D.DetectorParams(criterion=criterion))
+        dets = lidar_detect.detect_cars(ranges, AMIN, INC, lidar_detect.DetectorParams(criterion=criterion))
         assert len(dets) == 1
         det = dets[0]
         assert np.hypot(det.centre[0] - cx, det.centre[1] - cy) < 0.05
@@ -75,8 +74,8 @@ def test_area_criterion_is_minimal_bounding_box():
     """Area is ambiguous for an L (leg- and hypotenuse-aligned boxes tie), so only check it
     returns the smallest enclosing rectangle over the searched angles."""
     ranges = _raycast(_segments_of_box(2.5, 0.3, math.radians(30.0)), seed=1)
-    pts, _, _ = D.scan_to_points(ranges, AMIN, INC)
-    box = D.lshape_fit(pts, "area", refine=False)
+    pts, _, _ = lidar_detect.scan_to_points(ranges, AMIN, INC)
+    box = lidar_detect.lshape_fit(pts, "area", refine=False)
     area = box.extents[0] * box.extents[1]
     for th in np.radians(np.arange(0.0, 90.0, 1.0)):
         e1 = np.array([math.cos(th), math.sin(th)])
@@ -91,7 +90,7 @@ def test_walls_rejected_car_kept():
     segs = _segments_of_box(2.5, 0.3, yaw)
     segs += [((-1.0, 1.2), (6.0, 1.2)), ((-1.0, -1.0), (6.0, -1.0))]  # corridor walls
     ranges = _raycast(segs, seed=3)
-    dets = D.detect_cars(ranges, AMIN, INC)
+    dets = lidar_detect.detect_cars(ranges, AMIN, INC)
     assert len(dets) == 1
     assert np.hypot(*(dets[0].centre - [2.5, 0.3])) < 0.06
 
@@ -100,19 +99,19 @@ def test_no_returns_and_bad_input():
     r = np.full(NBEAMS, np.inf)
     r[::7] = np.nan
     r[::11] = 0.0
-    assert D.detect_cars(r, AMIN, INC) == []
+    assert lidar_detect.detect_cars(r, AMIN, INC) == []
     with pytest.raises(ValueError, match="angle_increment"):
-        D.scan_to_points(np.ones(5), 0.0, 0.0)
+        lidar_detect.scan_to_points(np.ones(5), 0.0, 0.0)
     with pytest.raises(ValueError, match="criterion"):
-        D.DetectorParams(criterion="bogus")
+        lidar_detect.DetectorParams(criterion="bogus")
     with pytest.raises(ValueError, match="points"):
-        D.lshape_fit(np.zeros((1, 2)))
+        lidar_detect.lshape_fit(np.zeros((1, 2)))
 
 
 def test_breakpoints_split_two_cars():
     segs = _segments_of_box(2.0, 0.5, 0.2) + _segments_of_box(2.0, -0.5, -0.1)
     ranges = _raycast(segs, seed=5)
-    dets = D.detect_cars(ranges, AMIN, INC)
+    dets = lidar_detect.detect_cars(ranges, AMIN, INC)
     assert len(dets) == 2
     ys = sorted(d.centre[1] for d in dets)
     assert abs(ys[0] + 0.5) < 0.06 and abs(ys[1] - 0.5) < 0.06
@@ -120,77 +119,78 @@ def test_breakpoints_split_two_cars():
 
 def test_head_on_rear_face():
     ranges = _raycast(_segments_of_box(3.0, 0.0, 0.0), seed=7)
-    det = D.detect_cars(ranges, AMIN, INC)[0]
+    det = lidar_detect.detect_cars(ranges, AMIN, INC)[0]
     assert np.hypot(*(det.centre - [3.0, 0.0])) < 0.04
     assert abs(det.yaw) < math.radians(3.0)
 
 
 # ----------------------------------------------------------------------------- camera
 def test_camera_projection_geometry():
-    p = C.CameraParams()
-    fx, _ = C.focal_lengths(p)
+    p = camera.CameraParams()
+    fx, _ = camera.focal_lengths(p)
     assert fx == pytest.approx(320 / math.tan(math.radians(p.hfov_deg / 2)))
-    box = C.true_bbox((2.0, 0.0, 0.0), p)
+    box = camera.true_bbox((2.0, 0.0, 0.0), p)
     assert box is not None
     u0, _, u1, _ = box
     assert (u0 + u1) / 2 == pytest.approx(p.width / 2, abs=1e-6)  # straight ahead: centred
-    assert C.true_bbox((-2.0, 0.0, 0.0), p) is None  # behind the camera
-    assert C.true_bbox((1.0, 5.0, 0.0), p) is None  # outside the field of view
+    assert camera.true_bbox((-2.0, 0.0, 0.0), p) is None  # behind the camera
+    assert camera.true_bbox((1.0, 5.0, 0.0), p) is None  # outside the field of view
     # bearing from the box centre: left positive
-    b = C.true_bbox((2.0, 0.5, 0.0), p)
-    assert C.bearing_from_bbox(b, p) == pytest.approx(math.atan2(0.5, 2.0), abs=0.02)
+    b = camera.true_bbox((2.0, 0.5, 0.0), p)
+    assert camera.bearing_from_bbox(b, p) == pytest.approx(math.atan2(0.5, 2.0), abs=0.02)
 
 
 def test_range_model_fit_and_depth():
-    p = C.CameraParams(pixel_sigma=0.0)
+    p = camera.CameraParams(pixel_sigma=0.0)
     rng = np.random.default_rng(0)
     d = np.linspace(0.6, 3.0, 40)
-    h = np.array([C.bbox_height(C.true_bbox((x, 0.0, 0.3), p)) for x in d])
-    abc = C.fit_range_model(h + rng.normal(0, 0.3, len(h)), d)
-    pred = C.range_from_height(h, abc)
+    h = np.array([camera.bbox_height(camera.true_bbox((x, 0.0, 0.3), p)) for x in d])
+    abc = camera.fit_range_model(h + rng.normal(0, 0.3, len(h)), d)
+    pred = camera.range_from_height(h, abc)
     assert np.sqrt(np.mean((pred - d) ** 2)) < 0.03
     # depth at the box centre sees the near face: about half a car length short, head on
-    det = C.simulate_detection((2.0, 0.0, 0.0), p, rng, abc=abc)
+    det = camera.simulate_detection((2.0, 0.0, 0.0), p, rng, abc=abc)
     assert det is not None and det.depth == pytest.approx(2.0 - 0.29, abs=0.03)
     with pytest.raises(ValueError, match="samples"):
-        C.fit_range_model([10.0, 20.0], [1.0, 2.0])
+        camera.fit_range_model([10.0, 20.0], [1.0, 2.0])
 
 
 def test_camera_noise_miss_and_dropout():
-    p = C.CameraParams(miss_prob=0.3, depth_dropout=0.5, false_positive_rate=0.0)
+    p = camera.CameraParams(miss_prob=0.3, depth_dropout=0.5, false_positive_rate=0.0)
     rng = np.random.default_rng(1)
-    dets = [C.simulate_detection((1.5, 0.2, 0.0), p, rng) for _ in range(400)]
+    dets = [camera.simulate_detection((1.5, 0.2, 0.0), p, rng) for _ in range(400)]
     miss = np.mean([x is None for x in dets])
     assert 0.2 < miss < 0.4
     got = [x for x in dets if x is not None]
     fallback = np.mean([x.depth == x.r_yolo for x in got])
     assert 0.4 < fallback < 0.6  # dropout repeats the YOLO range, as in the logs
-    fp = C.CameraParams(false_positive_rate=1.0, miss_prob=1.0)
-    d = C.simulate_detection((1.5, 0.2, 0.0), fp, rng)
+    fp = camera.CameraParams(false_positive_rate=1.0, miss_prob=1.0)
+    d = camera.simulate_detection((1.5, 0.2, 0.0), fp, rng)
     assert d is not None and d.false_positive
     with pytest.raises(ValueError, match="miss_prob"):
-        C.CameraParams(miss_prob=1.5)
+        camera.CameraParams(miss_prob=1.5)
 
 
 def test_simulated_stream_through_tracker():
     """Ray-cast scans and simulated camera frames -> events -> the same tracker as the logs."""
-    from jaxrace.perception import logs as L
+    from jaxrace.perception import logs
     from jaxrace.perception.settings import PoseSettings
 
     s = PoseSettings(lidar_mount=(0.0, 0.0, 0.0), camera_mount=(0.0, 0.0, 0.0), yolo_bias=0.0,
                      depth_offset=0.2, lidar_sigma=0.03)
-    cam = C.CameraParams(miss_prob=0.1, depth_dropout=0.2)
+    cam = camera.CameraParams(miss_prob=0.1, depth_dropout=0.2)
     rng = np.random.default_rng(4)
-    events = []
+    evs = []
     for i in range(30):
         t = 0.1 * i
         pose = (2.5 + 0.1 * t, 0.3, math.radians(20.0))
         if i % 3 == 0:
             segs = _segments_of_box(*pose) + [((-1.0, 1.5), (6.0, 1.5))]
-            dets = D.detect_cars(_raycast(segs, seed=i), AMIN, INC)
-            events.append(D.to_event(dets, t, max_candidates=4))
+            dets = lidar_detect.detect_cars(_raycast(segs, seed=i), AMIN, INC)
+            evs.append(events.lidar_detections_event(dets, t, max_candidates=4))
         else:
-            events.append(C.to_event(C.simulate_detection(pose, cam, rng), t, s))
-    rep = L.run_events(events, s)
+            evs.append(events.camera_detection_event(camera.simulate_detection(pose, cam, rng), t,
+                                                      s))
+    rep = logs.run_events(evs, s)
     assert np.hypot(rep.x[-1, 0] - (2.5 + 0.1 * 2.9), rep.x[-1, 1] - 0.3) < 0.08
     assert rep.accepted[1:].mean() > 0.7

@@ -10,8 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxrace.perception import logs as L
-from jaxrace.perception import ukf as U
+from jaxrace.perception import events, logs, ukf
 from jaxrace.perception.settings import REAL_CAR, PoseSettings
 
 
@@ -35,7 +34,7 @@ def _rb(sig, xp=np):
     (2, 1.0, 2.0, 1.0, 1 / 3, 7 / 3, 1 / 6),
 ])
 def test_weights_reference(n, a, b, k, wm0, wc0, wi):
-    Wm, Wc = U.merwe_weights(n, a, b, k)
+    Wm, Wc = ukf.merwe_weights(n, a, b, k)
     assert Wm[0] == pytest.approx(wm0, rel=1e-6)
     assert Wc[0] == pytest.approx(wc0, rel=1e-6)
     assert np.allclose(Wm[1:], wi, rtol=1e-6) and np.allclose(Wc[1:], wi, rtol=1e-6)
@@ -44,7 +43,7 @@ def test_weights_reference(n, a, b, k, wm0, wc0, wi):
 
 
 def test_sigma_points_reference():
-    s = U.sigma_points(np.array([1.0, 2.0]), np.array([[2.0, 0.5], [0.5, 1.0]]), 1.0, 2.0, 1.0)
+    s = ukf.sigma_points(np.array([1.0, 2.0]), np.array([[2.0, 0.5], [0.5, 1.0]]), 1.0, 2.0, 1.0)
     ref = [[1, 2], [3.44948974, 2.61237244], [1, 3.62018517], [-1.44948974, 1.38762756],
            [1, 0.37981483]]
     assert np.allclose(s, ref, atol=1e-8)
@@ -54,13 +53,13 @@ def test_one_step_reference():
     """The (c1) step. Its update vectors use the propagated sigma points (not redrawn)."""
     x0, P0 = np.array([2.0, 1.0, 1.0, 0.5]), np.diag([0.1, 0.1, 0.5, 0.5])
     pts = (0.1, 2.0, -1.0)
-    x, P, chi = U.ukf_predict(x0, P0, lambda c: U.cv_transition(c, 0.1), 0.01 * np.eye(4), *pts,
+    x, P, chi = ukf.ukf_predict(x0, P0, lambda c: ukf.cv_transition(c, 0.1), 0.01 * np.eye(4), *pts,
                               return_sigmas=True)
     assert np.allclose(x, [2.1, 1.05, 1.0, 0.5], atol=1e-12)
     assert np.allclose(np.diag(P), [0.115, 0.115, 0.51, 0.51], atol=1e-12)
     assert P[0, 2] == pytest.approx(0.05) and P[1, 3] == pytest.approx(0.05)
     R = np.diag([0.05 ** 2, 0.02 ** 2])
-    xu, Pu, info = U.ukf_update(x, P, np.array([2.35, 0.49]), _rb, R, *pts,
+    xu, Pu, info = ukf.ukf_update(x, P, np.array([2.35, 0.49]), _rb, R, *pts,
                                 angle_mask=np.array([False, True]), sigmas=chi)
     assert np.allclose(xu, [2.05540306, 1.0954226, 0.97876761, 0.52162984], atol=1e-8)
     assert np.allclose(np.diag(Pu), [1.31527062e-2, 1.24152686e-2, 4.86906927e-1,
@@ -74,7 +73,7 @@ def test_one_step_reference():
 def _filterpy_run(steps, pts, x0, P0, Q, R):
     fp = pytest.importorskip("filterpy.kalman")
     sp = fp.MerweScaledSigmaPoints(4, *pts)
-    f = fp.UnscentedKalmanFilter(4, 2, 0.1, lambda s: _rb(s), lambda s, dt: U.cv_transition(s, dt),
+    f = fp.UnscentedKalmanFilter(4, 2, 0.1, lambda s: _rb(s), lambda s, dt: ukf.cv_transition(s, dt),
                                  sp)
     f.x, f.P, f.Q, f.R = x0.copy(), P0.copy(), Q, R
     out = []
@@ -89,9 +88,9 @@ def _ours(steps, pts, x0, P0, Q, R, xp):
     x, P = xp.asarray(x0), xp.asarray(P0)
     out = []
     for dt, z in steps:
-        x, P = U.ukf_predict(x, P, lambda c, dt=dt: U.cv_transition(c, dt, 0.0, xp),
+        x, P = ukf.ukf_predict(x, P, lambda c, dt=dt: ukf.cv_transition(c, dt, 0.0, xp),
                              xp.asarray(Q), *pts, xp=xp)
-        x, P, _ = U.ukf_update(x, P, xp.asarray(z), lambda c: _rb(c, xp), xp.asarray(R), *pts,
+        x, P, _ = ukf.ukf_update(x, P, xp.asarray(z), lambda c: _rb(c, xp), xp.asarray(R), *pts,
                                angle_mask=xp.asarray([False, True]), xp=xp)
         out.append((np.asarray(x), np.asarray(P)))
     return out
@@ -126,9 +125,9 @@ def test_masked_update_equals_reduced():
         return np.concatenate([rb, rb[..., :1] - 0.1], axis=-1)
 
     z = np.array([1.6, 0.15, 1.4])
-    xm, Pm, im = U.ukf_update(x, P, z, h3, R, mask=np.array([True, True, False]),
+    xm, Pm, im = ukf.ukf_update(x, P, z, h3, R, mask=np.array([True, True, False]),
                               angle_mask=np.array([False, True, False]))
-    xr, Pr, ir = U.ukf_update(x, P, z[:2], _rb, R[:2, :2], angle_mask=np.array([False, True]))
+    xr, Pr, ir = ukf.ukf_update(x, P, z[:2], _rb, R[:2, :2], angle_mask=np.array([False, True]))
     assert np.allclose(xm, xr, atol=1e-12) and np.allclose(Pm, Pr, atol=1e-12)
     assert im.d2 == pytest.approx(ir.d2) and int(im.dof) == 2
 
@@ -137,7 +136,7 @@ def test_bearing_wraps():
     """A bearing residual across +-pi is wrapped, not 2 pi."""
     x, P = np.array([-2.0, 0.01, 0.0, 0.0]), np.diag([0.01, 0.01, 0.1, 0.1])
     z = np.array([2.0, -math.pi + 0.005])
-    xu, _, info = U.ukf_update(x, P, z, _rb, np.diag([0.01, 1e-4]),
+    xu, _, info = ukf.ukf_update(x, P, z, _rb, np.diag([0.01, 1e-4]),
                                angle_mask=np.array([False, True]))
     assert abs(info.y[1]) < 0.02 and np.hypot(*(xu[:2] - [-2.0, 0.0])) < 0.05
 
@@ -157,23 +156,23 @@ def test_gating_picks_best_and_rejects():
     Z = np.array([[3.0, 1.0, 0], [1.05, 0.45, 0], [0.0, -1.0, 0], [1.0, 0.5, 0]])
     valid = np.array([True, True, True, False])
     m = np.array([True, True, False])
-    k, d2, ok = U.gate_candidates(zp, S, Z, valid, 9.21, mask=m)
+    k, d2, ok = ukf.gate_candidates(zp, S, Z, valid, 9.21, mask=m)
     assert int(k) == 1 and bool(ok) and d2 == pytest.approx(0.5)
-    k, d2, ok = U.gate_candidates(zp, S, Z[[0, 2]], valid[[0, 2]], 9.21, mask=m)
+    k, d2, ok = ukf.gate_candidates(zp, S, Z[[0, 2]], valid[[0, 2]], 9.21, mask=m)
     assert not bool(ok)
 
 
 def test_tracker_recovers_after_target_jump():
     s = _settings(max_rejections=3, lost_timeout=100.0)
-    st = U.init_state(s)
+    st = ukf.init_state(s)
     for i in range(10):
-        ev = L.lidar_event(0.1 * i, [[2.0, 0.0]])
-        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        ev = events.lidar_event(0.1 * i, [[2.0, 0.0]])
+        st, x, _, info = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
     assert np.hypot(*(x[:2] - [2.0, 0.0])) < 0.02
     flags = []
     for i in range(10, 16):  # the target "teleports": first rejected, then re-initialised
-        ev = L.lidar_event(0.1 * i, [[2.0, 1.5]])
-        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        ev = events.lidar_event(0.1 * i, [[2.0, 1.5]])
+        st, x, _, info = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
         flags.append((bool(info.accepted), bool(info.reinit)))
     assert flags[:3] == [(False, False)] * 3
     assert flags[3] == (False, True)
@@ -183,23 +182,23 @@ def test_tracker_recovers_after_target_jump():
 
 def test_missed_detections_do_not_count_as_rejections():
     s = _settings(max_rejections=2, lost_timeout=100.0)
-    st = U.init_state(s)
-    ev = L.lidar_event(0.0, [[2.0, 0.0]])
-    st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    st = ukf.init_state(s)
+    ev = events.lidar_event(0.0, [[2.0, 0.0]])
+    st, *_ = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
     for i in range(1, 6):
-        ev = L.lidar_event(0.1 * i, np.zeros((0, 2)))
-        st, _, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        ev = events.lidar_event(0.1 * i, np.zeros((0, 2)))
+        st, _, _, info = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
         assert not bool(info.reinit) and int(st.n_reject) == 0
 
 
 def test_camera_range_outlier_dropped_keeps_depth():
     s = _settings(bias_states=False, depth_offset=0.0, yolo_bias=0.0)
-    st = U.init_state(s)
+    st = ukf.init_state(s)
     for i in range(8):
-        ev = L.camera_event(0.3 * i, 2.0, 0.1, 1.95, s)
-        st, x, _, _ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
-    ev = L.camera_event(2.5, 1.5, 0.1, 1.95, s)  # YOLO far off (ratio rule ok), depth fine
-    st, x2, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        ev = events.camera_event(0.3 * i, 2.0, 0.1, 1.95, s)
+        st, x, _, _ = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+    ev = events.camera_event(2.5, 1.5, 0.1, 1.95, s)  # YOLO far off (ratio rule ok), depth fine
+    st, x2, _, info = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
     assert bool(info.accepted) and bool(info.depth_used)
     assert abs(np.hypot(*x2[:2]) - np.hypot(*x[:2])) < 0.03
 
@@ -208,7 +207,7 @@ def test_ego_motion_compensation():
     """Opponent parked at world (3, 0); ego drives forward 0.5 m/s and turns; with odometry
     the relative estimate follows the true relative position."""
     s = _settings(q_acc=1e-5, q_pos=1e-6)
-    st = U.init_state(s)
+    st = ukf.init_state(s)
     ego_pose = np.zeros(3)
     rng = np.random.default_rng(0)
     prev = ego_pose.copy()
@@ -221,8 +220,8 @@ def test_ego_motion_compensation():
         d = np.array([[cp, sp], [-sp, cp]]) @ (ego_pose[:2] - prev[:2])
         ego = np.array([d[0], d[1], ego_pose[2] - prev[2]])
         prev = ego_pose
-        ev = L.lidar_event(t, [rel + 0.01 * rng.standard_normal(2)])
-        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s,
+        ev = events.lidar_event(t, [rel + 0.01 * rng.standard_normal(2)])
+        st, x, _, info = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s,
                                         ego=ego)
         assert bool(info.accepted) or i == 0
     assert np.hypot(*(x[:2] - rel)) < 0.02
@@ -231,8 +230,8 @@ def test_ego_motion_compensation():
 
 def test_output_times_prediction():
     s = _settings()
-    ev = [L.lidar_event(0.1 * i, [[2.0 + 0.05 * i, 0.0]]) for i in range(20)]
-    rep = L.run_events(ev, s, output_times=np.arange(0.0, 2.5, 0.1) + 0.05)
+    ev = [events.lidar_event(0.1 * i, [[2.0 + 0.05 * i, 0.0]]) for i in range(20)]
+    rep = logs.run_events(ev, s, output_times=np.arange(0.0, 2.5, 0.1) + 0.05)
     assert rep.out_x.shape == (25, 4)
     assert np.isnan(rep.out_x[0]).all() or rep.out_t[0] > 0
     late = rep.out_t > 1.0
@@ -250,40 +249,45 @@ def test_jax_step_matches_numpy_and_vmaps(bias_states, model):
         t = 0.2 * i
         p = np.array([2.0 + 0.1 * t, 0.3 - 0.05 * t])
         if i % 3 == 0:
-            evs.append(L.lidar_event(t, [p + 0.02 * rng.standard_normal(2), [5.0, 2.0]]))
+            evs.append(events.lidar_event(t, [p + 0.02 * rng.standard_normal(2), [5.0, 2.0]]))
         else:
             r, b = np.hypot(*p), math.atan2(p[1], p[0])
             depth = r if i % 4 == 0 else r - 0.1
-            evs.append(L.camera_event(t, r + 0.05 * rng.standard_normal(), b, depth, s))
+            evs.append(events.camera_event(t, r + 0.05 * rng.standard_normal(), b, depth, s))
     ref = []
-    st = U.init_state(s)
+    st = ukf.init_state(s)
     for e in evs:
-        Z = np.zeros((2, U.NZ)); Z[:len(e.Z)] = e.Z
+        Z = np.zeros((2, ukf.NZ)); Z[:len(e.Z)] = e.Z
         v = np.zeros(2, bool); v[:len(e.valid)] = e.valid
-        st, x, _, _ = U.tracker_step(st, e.t, e.sensor, Z, v, e.mask, s)
+        st, x, _, _ = ukf.tracker_step(st, e.t, e.sensor, Z, v, e.mask, s)
         ref.append(x)
     with _x64():
-        step = jax.jit(jax.vmap(lambda st, t, sen, Z, v, m: U.tracker_step(
+        step = jax.jit(jax.vmap(lambda st, t, sen, Z, v, m: ukf.tracker_step(
             st, t, sen, Z, v, m, s, jnp.zeros(3), jnp)))
         B = 3
         stj = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape),
-                                     U.init_state(s, jnp))
+                                     ukf.init_state(s, jnp))
         for e, xr in zip(evs, ref):
-            Z = np.zeros((2, U.NZ)); Z[:len(e.Z)] = e.Z
+            Z = np.zeros((2, ukf.NZ)); Z[:len(e.Z)] = e.Z
             v = np.zeros(2, bool); v[:len(e.valid)] = e.valid
             bc = lambda a: jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a))
             stj, xj, _, _ = step(stj, bc(e.t), bc(e.sensor), bc(Z), bc(v), bc(e.mask))
             assert np.abs(np.asarray(xj) - xr[None]).max() < 1e-9
 
 
-def test_ukf_imports_without_jax():
+def test_ukf_and_estimator_run_without_jax():
     code = ("import sys; sys.modules['jax'] = None; sys.modules['jax.numpy'] = None\n"
-            "import jaxrace.perception as P, jaxrace.perception.ukf as U\n"
+            "import jaxrace.perception as P\nfrom jaxrace.perception import ukf\n"
             "import numpy as np\n"
-            "s = P.REAL_CAR; st = U.init_state(s)\n"
+            "s = P.REAL_CAR; st = ukf.init_state(s)\n"
             "e = P.lidar_event(0.0, [[1.0, 0.0]])\n"
-            "st, x, _, _ = U.tracker_step(st, e.t, e.sensor, e.Z, e.valid, e.mask, s)\n"
-            "assert abs(x[0] - 1.0) < 0.1\n")
+            "st, x, _, _ = ukf.tracker_step(st, e.t, e.sensor, e.Z, e.valid, e.mask, s)\n"
+            "assert abs(x[0] - 1.0) < 0.1\n"
+            "from jaxrace.perception.estimator import OpponentEstimator\n"
+            "pose, vel, ok = OpponentEstimator().update(0.0, np.full(1080, 10.0), [1, 2, 0])\n"
+            "assert not ok and np.allclose(pose, [11, 2, 0])\n"
+            "assert not any(m == 'jax' or m.startswith(('jax.', 'flax', 'scipy'))\n"
+            "               for m, v in sys.modules.items() if v is not None)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        check=False)
     assert r.returncode == 0, r.stderr
@@ -295,7 +299,7 @@ def test_settings_validation():
     with pytest.raises(ValueError, match="camera_mount"):
         PoseSettings(camera_mount=(0.0, 0.0))
     with pytest.raises(ValueError, match="alpha"):
-        U.merwe_weights(4, 0.0, 2.0, 0.0)
+        ukf.merwe_weights(4, 0.0, 2.0, 0.0)
 
 
 # ----------------------------------------------------------------------------- coordinated turn
@@ -310,13 +314,13 @@ def test_ct_transition_integrates_the_arc_and_tends_to_cv():
         vm = v + 0.5 * h * w * np.array([-v[1], v[0]])
         ref[:2] += h * vm
         ref[2:4] = v + h * w * np.array([-vm[1], vm[0]])
-    out = U.ct_transition(x, dt)
+    out = ukf.ct_transition(x, dt)
     assert np.abs(out[:5] - ref).max() < 1e-6 and out[5] == x[5]
     assert np.hypot(*out[2:4]) == pytest.approx(np.hypot(*x[2:4]))  # speed kept
     x0 = x.copy()
     x0[4] = 1e-7
-    cv = U.cv_transition(np.delete(x0, 4), dt)
-    assert np.abs(np.delete(U.ct_transition(x0, dt), 4) - cv).max() < 1e-6
+    cv = ukf.cv_transition(np.delete(x0, 4), dt)
+    assert np.abs(np.delete(ukf.ct_transition(x0, dt), 4) - cv).max() < 1e-6
 
 
 def test_ct_predict_matches_filterpy():
@@ -326,16 +330,16 @@ def test_ct_predict_matches_filterpy():
     P0 = np.diag([0.05, 0.04, 0.2, 0.2, 0.3])
     sp = fp.MerweScaledSigmaPoints(5, s.alpha, s.beta, s.kappa)
     f = fp.UnscentedKalmanFilter(5, 2, 0.1, lambda c: c[:2],
-                                 lambda c, dt: U.ct_transition(c, dt), sp)
+                                 lambda c, dt: ukf.ct_transition(c, dt), sp)
     f.x, f.P, f.R = x0.copy(), P0.copy(), np.diag([0.04 ** 2] * 2)
     x, P = x0, P0
     for dt, z in ((0.1, [2.16, 0.55]), (0.4, [2.75, 0.71]), (0.25, [3.1, 0.85])):
-        f.Q = U.process_noise(dt, s)
+        f.Q = ukf.process_noise(dt, s)
         f.predict(dt=dt)
         f.update(np.array(z))
-        x, P = U.ukf_predict(x, P, lambda c, dt=dt: U.transition(c, dt, s), U.process_noise(dt, s),
+        x, P = ukf.ukf_predict(x, P, lambda c, dt=dt: ukf.transition(c, dt, s), ukf.process_noise(dt, s),
                              s.alpha, s.beta, s.kappa)
-        x, P, _ = U.ukf_update(x, P, np.array(z), lambda c: c[:, :2], f.R, s.alpha, s.beta,
+        x, P, _ = ukf.ukf_update(x, P, np.array(z), lambda c: c[:, :2], f.R, s.alpha, s.beta,
                                s.kappa)
         assert np.abs(f.x - x).max() < 1e-9 and np.abs(f.P - P).max() < 1e-9
 
@@ -348,16 +352,16 @@ def test_ct_tracker_follows_a_circle_better_than_cv():
     for model in ("cv", "ct"):
         s = _settings(motion_model=model, bias_states=False, q_acc=0.01, q_omega=0.03,
                       q_pos=1e-6, v0_sigma=2.0, omega0_sigma=1.0)
-        st = U.init_state(s)
+        st = ukf.init_state(s)
         e = []
         for i in range(80):
             t = 0.05 * i
             p = 2.0 * np.array([math.sin(t), 1.0 - math.cos(t)]) + [1.0, 0.0]
             if i % 5 == 0:
-                ev = L.lidar_event(t, [p + 0.02 * rng.standard_normal(2)])
-                st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+                ev = events.lidar_event(t, [p + 0.02 * rng.standard_normal(2)])
+                st, *_ = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
             elif t > 2.0:
-                x, _ = U.tracker_predict(st, t, s)
+                x, _ = ukf.tracker_predict(st, t, s)
                 e.append(np.hypot(*(x[:2] - p)))
         err[model] = np.sqrt(np.mean(np.square(e)))
     assert err["ct"] < 0.05 and err["ct"] < 0.5 * err["cv"], err
@@ -365,12 +369,12 @@ def test_ct_tracker_follows_a_circle_better_than_cv():
 
 def test_ct_turn_rate_is_bounded():
     s = _settings(motion_model="ct", bias_states=False, omega_max=1.0, omega0_sigma=10.0)
-    st = U.init_state(s)
+    st = ukf.init_state(s)
     for i in range(6):  # a target jumping around a tight circle pulls omega up
         a = 1.2 * i
-        ev = L.lidar_event(0.1 * i, [[2.0 + 0.3 * math.cos(a), 0.3 * math.sin(a)]])
-        st, x, _, _ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
-        assert abs(x[U.OMEGA]) <= 1.0 + 1e-12
+        ev = events.lidar_event(0.1 * i, [[2.0 + 0.3 * math.cos(a), 0.3 * math.sin(a)]])
+        st, x, _, _ = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        assert abs(x[ukf.OMEGA]) <= 1.0 + 1e-12
 
 
 def test_camera_must_agree_in_bearing():
@@ -379,18 +383,18 @@ def test_camera_must_agree_in_bearing():
     re-initialise the track from the camera (``camera_max_rejections``)."""
     s = _settings(bias_states=False, depth_offset=0.0, yolo_bias=0.0, camera_max_rejections=2,
                   max_rejections=100, lost_timeout=100.0)
-    st = U.init_state(s)
+    st = ukf.init_state(s)
     for i in range(8):
-        ev = L.camera_event(0.3 * i, 2.0, 0.0, 2.0, s)
-        st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        ev = events.camera_event(0.3 * i, 2.0, 0.0, 2.0, s)
+        st, *_ = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
     flags = []
     for i in range(8, 11):  # same range, bearing 0.5 rad off
-        ev = L.camera_event(0.3 * i, 2.0, 0.5, 2.0, s)
-        st, x, _, info = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+        ev = events.camera_event(0.3 * i, 2.0, 0.5, 2.0, s)
+        st, x, _, info = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
         flags.append((bool(info.accepted), bool(info.reinit)))
         if i < 10:  # LiDAR clusters that fit the stale track do not keep it alive
-            ev = L.lidar_event(0.3 * i + 0.1, [[2.0, 0.0]])
-            st, *_ = U.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
+            ev = events.lidar_event(0.3 * i + 0.1, [[2.0, 0.0]])
+            st, *_ = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s)
     assert flags == [(False, False), (False, False), (False, True)]
     assert abs(math.atan2(x[1], x[0]) - 0.5) < 1e-6
 
@@ -401,5 +405,5 @@ def test_new_settings_validation():
     with pytest.raises(ValueError, match="camera_max_rejections"):
         PoseSettings(camera_max_rejections=0)
     with pytest.raises(ValueError, match="smoother needs"):
-        L.rts_smooth(L.run_events([L.lidar_event(0.1 * i, [[2.0, 0.0]]) for i in range(3)],
+        logs.rts_smooth(logs.run_events([events.lidar_event(0.1 * i, [[2.0, 0.0]]) for i in range(3)],
                                   _settings(motion_model="ct")))

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import REPO, shared_path
 
-from jaxrace.perception import logs as L
+from jaxrace.perception import logs
 from jaxrace.perception.settings import CALIBRATED_FIELDS, REAL_CAR
 
 OUTLIER_FILE_LINES = (183, 193, 194, 195, 197, 198)  # LiDAR rows > 0.5 m off (README)
@@ -19,22 +19,22 @@ OUTLIER_FILE_LINES = (183, 193, 194, 195, 197, 198)  # LiDAR rows > 0.5 m off (R
 
 @pytest.fixture(scope="module")
 def bad():
-    return L.read_log(shared_path("reference", "real_logs", "logged_data.csv"))
+    return logs.read_log(shared_path("reference", "real_logs", "logged_data.csv"))
 
 
 @pytest.fixture(scope="module")
 def good():
-    return L.read_log(shared_path("reference", "real_logs", "logged_data_good.csv"))
+    return logs.read_log(shared_path("reference", "real_logs", "logged_data_good.csv"))
 
 
 @pytest.fixture(scope="module")
 def good_eval(good):
-    return L.evaluate_log(good, REAL_CAR, "9:246", smoother=True, skip_first_s=1.0)
+    return logs.evaluate_log(good, REAL_CAR, "9:246", smoother=True, skip_first_s=1.0)
 
 
 @pytest.fixture(scope="module")
 def bad_eval(bad):
-    return L.evaluate_log(bad, REAL_CAR, None, smoother=True, skip_first_s=1.0)
+    return logs.evaluate_log(bad, REAL_CAR, None, smoother=True, skip_first_s=1.0)
 
 
 def test_reader(bad, good):
@@ -51,26 +51,26 @@ def test_reader(bad, good):
 
 
 def test_row_ranges(good):
-    idx = L.parse_rows("9:246", good.n)
+    idx = logs.parse_rows("9:246", good.n)
     assert idx[0] == 8 and idx[-1] == 245 and len(idx) == 238
     with pytest.raises(ValueError, match="row range"):
-        L.parse_rows("0:10", good.n)
+        logs.parse_rows("0:10", good.n)
     with pytest.raises(ValueError, match="A:B"):
-        L.parse_rows("9-246", good.n)
+        logs.parse_rows("9-246", good.n)
 
 
 def test_paper_table_reproduced(good):
-    t = L.single_sensor_rmse(good, L.parse_rows("9:246", good.n))
-    for k, ref in L.PAPER_TABLE.items():
+    t = logs.single_sensor_rmse(good, logs.parse_rows("9:246", good.n))
+    for k, ref in logs.PAPER_TABLE.items():
         assert round(t[k][0], 4) == ref[0] and round(t[k][1], 4) == ref[1], k
     assert (t["lidar"][2], t["depth"][2], t["yolo"][2], t["paper_ukf"][2]) == (66, 172, 172, 238)
 
 
 def test_replay_deterministic_and_causal(good):
-    a = L.replay_log(good, REAL_CAR)
-    b = L.replay_log(good, REAL_CAR)
+    a = logs.replay_log(good, REAL_CAR)
+    b = logs.replay_log(good, REAL_CAR)
     assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P)
-    part = L.replay_log(good, REAL_CAR, upto=100)  # later rows cannot change earlier output
+    part = logs.replay_log(good, REAL_CAR, upto=100)  # later rows cannot change earlier output
     assert np.array_equal(part.x, a.x[:100])
 
 
@@ -97,8 +97,8 @@ def test_targets_bad(bad_eval):
 
 
 def test_smoother_is_offline(good):
-    rep = L.replay_log(good, REAL_CAR)
-    xs, Ps = L.rts_smooth(rep)
+    rep = logs.replay_log(good, REAL_CAR)
+    xs, Ps = logs.rts_smooth(rep)
     assert np.allclose(xs[-1], rep.x[-1])  # last sample: nothing later to use
     assert not np.allclose(xs[:-1], rep.x[:-1])
     assert np.all(np.diagonal(Ps, axis1=1, axis2=2) <= np.diagonal(rep.P, axis1=1, axis2=2)
@@ -110,7 +110,7 @@ def test_calibration_reproduces_defaults(bad):
     to the chosen point to keep the test short; the full search is --calibrate)."""
     grid = {"lidar_mount": ("yaw",), "bias_states": (True,), "range_inflation": (0.0,),
             "q_acc": (REAL_CAR.q_acc,), "q_bias": (REAL_CAR.q_bias,)}
-    s, _ = L.calibrate(bad, REAL_CAR, grid=grid)
+    s, _ = logs.calibrate(bad, REAL_CAR, grid=grid)
     for k in CALIBRATED_FIELDS:
         a, b = getattr(s, k), getattr(REAL_CAR, k)
         assert np.allclose(a, b, rtol=1e-5, atol=1e-9), (k, a, b)
@@ -137,21 +137,21 @@ def _row(flag, t):
 def test_bad_files_raise(tmp_path):
     ok = tmp_path / "ok.csv"
     _write(ok, HEADER, [_row(2, 1.0), _row(1, 2.0)])
-    assert L.read_log(ok).n == 2
+    assert logs.read_log(ok).n == 2
     p = tmp_path / "missing.csv"
     _write(p, HEADER.replace(",depth", ""), [_row(2, 1.0)[:16] + _row(2, 1.0)[17:]])
     with pytest.raises(ValueError, match="missing column.*depth"):
-        L.read_log(p)
+        logs.read_log(p)
     p = tmp_path / "time.csv"
     _write(p, HEADER, [_row(2, 1.0), _row(1, 2.0), _row(2, 2.0)])
     with pytest.raises(ValueError, match="timestamps not strictly increasing"):
-        L.read_log(p)
+        logs.read_log(p)
     p = tmp_path / "flag.csv"
     _write(p, HEADER, [_row(3, 1.0)])
     with pytest.raises(ValueError, match="flag"):
-        L.read_log(p)
+        logs.read_log(p)
     with pytest.raises(ValueError, match="not found"):
-        L.read_log(tmp_path / "nope.csv")
+        logs.read_log(tmp_path / "nope.csv")
 
 
 def test_script_json_last_line(tmp_path):

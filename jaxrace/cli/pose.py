@@ -13,12 +13,12 @@ scored with the estimate right after their own update. The last line printed is 
 object (with --json): {"rmse": {"lidar", "depth", "yolo", "ukf", "paper_ukf"[, "smoother"]}:
 [x, y], "rows", "file"}; "ukf" is always the causal filter, "smoother" the offline RTS pass.
 
-``--episodes N``: N simulated runs (jaxrace.perception.sim: RaceEnv in JAX with full scans, the
+``--episodes N``: N simulated runs (jaxrace.perception.study: RaceEnv in JAX with full scans, the
 LiDAR detector and the simulated camera at the paper's rates and noise, the UKF with
-jaxrace.perception.sim.SIM_SETTINGS, scored at 10 Hz in the ego frame). ``--track``: a track
+jaxrace.perception.settings.SIM_SETTINGS, scored at 10 Hz in the ego frame). ``--track``: a track
 name or map yaml (default: tracks/default, else the shared Spielberg map). The last line (with
 --json) is {"rmse": {"lidar", "depth", "yolo", "ukf"}: [x, y], "track_loss_rate",
-"wrong_cluster_share", "episodes", ...}; see jaxrace.perception.sim.summarize for the
+"wrong_cluster_share", "episodes", ...}; see jaxrace.perception.study.summarize for the
 definitions. ``--calibrate --episodes N`` refits the simulated sensor models instead.
 """
 
@@ -30,7 +30,7 @@ import math
 import time
 from pathlib import Path
 
-from jaxrace.perception import logs as L
+from jaxrace.perception import logs
 from jaxrace.perception.settings import CALIBRATED_FIELDS, REAL_CAR
 
 
@@ -70,12 +70,12 @@ def main(argv=None) -> int:
     if a.track is not None or a.seed is not None:
         ap.error("--track and --seed go with --episodes")
     try:
-        log = L.read_log(_resolve(a.log))
+        log = logs.read_log(_resolve(a.log))
     except ValueError as e:
         ap.error(str(e))
 
     if a.calibrate:
-        s, rep = L.calibrate(log, verbose=False)
+        s, rep = logs.calibrate(log, verbose=False)
         print(f"calibrated on {Path(log.path).name}: hyperparameters {rep['hyperparameters']}, "
               f"CV RMSE x {rep['cv_rmse'][0]:.4f} y {rep['cv_rmse'][1]:.4f} m")
         for name in CALIBRATED_FIELDS:
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
         return 0
 
     try:
-        ev = L.evaluate_log(log, REAL_CAR, a.rows, smoother=a.smoother, skip_first_s=1.0)
+        ev = logs.evaluate_log(log, REAL_CAR, a.rows, smoother=a.smoother, skip_first_s=1.0)
     except ValueError as e:
         ap.error(str(e))
     r = ev["rmse"]
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     if a.smoother:
         print(f"RTS smoother (offline) {r['smoother'][0]:.4f} / {r['smoother'][1]:.4f}")
     if a.plot:
-        L.plot_log(log, ev, a.plot, a.rows)
+        logs.plot_log(log, ev, a.plot, a.rows)
         print(f"plot written to {a.plot}")
     if a.json:
         keys = ("lidar", "depth", "yolo", "ukf", "paper_ukf") + (("smoother",) if a.smoother
@@ -122,12 +122,12 @@ def _episodes(ap, a) -> int:
         ap.error(f"--episodes must be >= 1, got {a.episodes}")
     if a.rows is not None or a.smoother:
         ap.error("--rows and --smoother go with --log")
-    from jaxrace.perception import sim as S
+    from jaxrace.perception import study
 
     t0 = time.time()
     if a.calibrate:
         seed = 1000 if a.seed is None else a.seed
-        s, fit = S.calibrate_sim_settings(a.episodes, a.track, seed=seed)
+        s, fit = study.calibrate_sim_settings(a.episodes, a.track, seed=seed)
         print(f"simulated sensor models fitted on {a.episodes} episodes (seed {seed}, "
               f"{time.time() - t0:.0f} s):")
         for k, v in fit.items():
@@ -138,9 +138,9 @@ def _episodes(ap, a) -> int:
                               "episodes": a.episodes, "seed": seed}))
         return 0
     seed = 0 if a.seed is None else a.seed
-    track = a.track or S.default_track()
+    track = a.track or study.default_track()
     try:
-        summ, kept = S.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
+        summ, kept = study.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
                                  workers=a.workers)
     except (ValueError, OSError) as e:
         ap.error(str(e))
@@ -166,7 +166,7 @@ def _episodes(ap, a) -> int:
           f"longest loss {summ['max_loss_s']:.1f} s; wrong-cluster share of used LiDAR updates "
           f"{summ['wrong_cluster_share']:.4f}; mean acquisition {summ['acquisition_s']:.2f} s")
     if a.plot:
-        S.plot_episode(kept[0], a.plot, f"simulated episode 0 (seed {seed}): estimate vs truth")
+        study.plot_episode(kept[0], a.plot, f"simulated episode 0 (seed {seed}): estimate vs truth")
         print(f"plot written to {a.plot}")
     if a.json:
         out = {"rmse": {k: [round(v, 6) for v in r[k]] for k in ("lidar", "depth", "yolo", "ukf")},

@@ -1,21 +1,28 @@
-"""Opponent pose estimation: UKF over numpy / jax.numpy, LiDAR L-shape detector, simulated
-camera detector, and replay/scoring on the real-car logs.
+"""Opponent pose estimation, split by who runs it.
+
+* ``events`` (the tracker's input), ``ukf`` (the tracker over numpy / jax.numpy),
+  ``lidar_detect`` (L-shape detector), ``camera`` (simulated camera detector), ``settings``
+  (real-car and simulation settings) and ``estimator`` (the closed-loop OpponentEstimator):
+  numpy only, run on the car and in the evaluation.
+* ``logs``: replay, scoring and calibration on the real-car logs.
+* ``study``: the simulated study (JAX rollouts through the env); import it explicitly.
 
 Importing this package needs numpy only (no JAX, scipy or matplotlib at import time).
 """
 
 from .camera import CameraParams, simulate_detection
+from .estimator import OpponentEstimator
+from .events import Event, camera_event, lidar_event
 from .lidar_detect import DetectorParams, detect_cars
-from .logs import (
-    Event,
-    camera_event,
-    evaluate_log,
-    lidar_event,
-    log_events,
-    read_log,
-    run_events,
+from .logs import evaluate_log, log_events, read_log, run_events
+from .settings import (
+    CALIBRATED_FIELDS,
+    REAL_CAR,
+    SIM_SENSORS,
+    SIM_SETTINGS,
+    PoseSettings,
+    SimSensors,
 )
-from .settings import CALIBRATED_FIELDS, REAL_CAR, PoseSettings
 from .ukf import (
     CAMERA,
     LIDAR,
@@ -38,10 +45,14 @@ __all__ = [
     "NX",
     "NZ",
     "REAL_CAR",
+    "SIM_SENSORS",
+    "SIM_SETTINGS",
     "CameraParams",
     "DetectorParams",
     "Event",
+    "OpponentEstimator",
     "PoseSettings",
+    "SimSensors",
     "StepInfo",
     "TrackState",
     "camera_event",

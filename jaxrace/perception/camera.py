@@ -16,6 +16,9 @@ from functools import lru_cache
 
 import numpy as np
 
+from jaxrace.geometry import to_local, to_world
+from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
+
 __all__ = [
     "CameraDetection",
     "CameraParams",
@@ -29,7 +32,6 @@ __all__ = [
     "project",
     "range_from_height",
     "simulate_detection",
-    "to_event",
     "true_bbox",
 ]
 
@@ -43,8 +45,8 @@ class CameraParams:
     hfov_deg: float = 69.4
     vfov_deg: float = 42.5
     mount: tuple = (0.0, 0.0, 0.1, 0.0)  # camera (x, y, z, yaw) in the base frame
-    car_length: float = 0.58
-    car_width: float = 0.31
+    car_length: float = CAR_LENGTH
+    car_width: float = CAR_WIDTH
     car_height: float = 0.2
     pixel_sigma: float = 2.0             # std of each box edge [px]
     center_sigma: float = 0.0            # extra std of the box's horizontal position [px]
@@ -91,22 +93,16 @@ def focal_lengths(p: CameraParams) -> tuple:
 
 def box_corners(pose, p: CameraParams) -> np.ndarray:
     """The opponent box's 8 corners (8, 3) in the base frame."""
-    x, y, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    out = []
-    for sx in (-1, 1):
-        for sy in (-1, 1):
-            lx, ly = sx * p.car_length / 2, sy * p.car_width / 2
-            for z in (0.0, p.car_height):
-                out.append((x + c * lx - s * ly, y + s * lx + c * ly, z))
-    return np.array(out)
+    local = np.array([(sx * p.car_length / 2, sy * p.car_width / 2)
+                      for sx in (-1, 1) for sy in (-1, 1) for _ in range(2)])
+    xy = to_world(local, np.asarray(pose, float))
+    return np.c_[xy, np.tile([0.0, p.car_height], 4)]
 
 
 def _to_camera(P, p: CameraParams) -> np.ndarray:
     mx, my, mz, myaw = p.mount
-    c, s = math.cos(myaw), math.sin(myaw)
-    d = np.asarray(P, float) - [mx, my, mz]
-    return np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]]
+    P = np.asarray(P, float)
+    return np.c_[to_local(P[:, :2], np.array([mx, my, myaw])), P[:, 2] - mz]
 
 
 def project(P, p: CameraParams):
@@ -194,11 +190,9 @@ def depth_along_ray(pose, bearing: float, p: CameraParams) -> float:
     mx, my, _, myaw = p.mount
     a = myaw + bearing
     d = np.array([math.cos(a), math.sin(a)])
-    x, y, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    o = np.array([mx - x, my - y])
-    ol = np.array([c * o[0] + s * o[1], -s * o[0] + c * o[1]])  # ray in the car frame
-    dl = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    pose = np.asarray(pose, float)
+    ol = to_local(np.array([mx, my]), pose)  # the ray in the car frame
+    dl = to_local(d, np.array([0.0, 0.0, pose[2]]))
     half = np.array([p.car_length / 2, p.car_width / 2])
     tmin, tmax = -math.inf, math.inf
     for k in range(2):  # slab intersection
@@ -252,15 +246,3 @@ def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None
     if not math.isfinite(depth) or rng.random() < p.depth_dropout:
         depth = r_yolo
     return CameraDetection(nb, r_yolo, bearing, float(depth), fp)
-
-
-def to_event(det: CameraDetection | None, t: float, s=None):
-    """Tracker event (see ``logs.camera_event``) for a detection at time ``t`` [s]; a missed
-    detection (None) gives an event with no valid candidate."""
-    from . import logs
-    from .settings import REAL_CAR
-
-    s = REAL_CAR if s is None else s
-    if det is None:
-        return logs.camera_event(t, math.nan, math.nan, math.nan, s)
-    return logs.camera_event(t, det.r_yolo, det.bearing, det.depth, s)

@@ -16,8 +16,8 @@ Pipeline
    to an axis is taken to the *whole side* (min edge or max edge) whose distance vector has the
    smaller norm, as in the paper's pseudo-code; ``d0`` floors the closeness distances.
 4. :func:`car_centre`: the visible L only covers the near sides; with the known car size
-   (0.58 x 0.31 m) each axis is extended away from the sensor to give the box centre and yaw
-   (yaw modulo pi).
+   (jaxrace.vehicle's, 0.58 x 0.31 m) each axis is extended away from the sensor to give the
+   box centre and yaw (yaw modulo pi).
 5. :func:`detect_cars`: keeps clusters whose visible extent fits a car (walls and other long
    straight clusters are rejected) and returns candidate centres for the tracker's gating.
 """
@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
+
 __all__ = [
     "CRITERIA",
     "Box",
@@ -39,7 +41,6 @@ __all__ = [
     "detect_cars",
     "lshape_fit",
     "scan_to_points",
-    "to_event",
 ]
 
 CRITERIA = ("area", "closeness", "variance")
@@ -58,8 +59,8 @@ class DetectorParams:
     dtheta_deg: float = 1.0        # L-shape search step
     refine: bool = True            # second pass around the best angle at dtheta / 10
     d0: float = 0.01               # closeness floor [m]
-    car_length: float = 0.58
-    car_width: float = 0.31
+    car_length: float = CAR_LENGTH
+    car_width: float = CAR_WIDTH
     size_tol: float = 0.12         # allowed excess of the visible extent over the car size [m]
     min_extent: float = 0.08       # clusters whose longest visible side is shorter are dropped [m]
     max_missing: int | None = None  # more consecutive no-return beams always break a cluster
@@ -203,7 +204,7 @@ def lshape_fit(points, criterion: str = "variance", dtheta_deg: float = 1.0,
     return Box(th, c1, c2, corners, score)
 
 
-def car_centre(box: Box, car_length: float = 0.58, car_width: float = 0.31,
+def car_centre(box: Box, car_length: float = CAR_LENGTH, car_width: float = CAR_WIDTH,
                sensor=(0.0, 0.0)):
     """Centre (2,) [m] and yaw (mod pi) [rad] of a car of known size from its visible box.
 
@@ -270,12 +271,3 @@ def detect_cars(ranges, angle_min: float, angle_increment: float,
         out.append(Detection(centre, yaw, box, cp))
     out.sort(key=lambda d: float(np.hypot(*d.centre)))
     return out
-
-
-def to_event(dets: list, t: float, max_candidates: int | None = None):
-    """Tracker event (``logs.lidar_event``) at time ``t`` [s] from :func:`detect_cars` output
-    (all candidates go to the tracker, which gates them); ``max_candidates`` fixes K."""
-    from . import logs
-
-    c = np.array([d.centre for d in dets], dtype=float).reshape(-1, 2)
-    return logs.lidar_event(t, c, max_candidates=max_candidates)

@@ -13,23 +13,25 @@ Row numbering follows the README: *data rows* are numbered from 1 (data row ``i`
 ``9:246`` = file lines 10-247 = 0-based indices ``8..245`` (238 rows). Arrays in
 :class:`PoseLog` are 0-based as usual; :func:`parse_rows` converts.
 
-The estimator consumes events (:class:`Event`: time, sensor, candidate measurements, masks).
-:func:`log_events` turns a log into events; a simulator builds the same events with
-:func:`lidar_event` / :func:`camera_event` and feeds them to :func:`run_events`. Replays are
+The tracker consumes events (``Event``: time, sensor, candidate measurements, masks).
+:func:`log_events` turns a log into events (:mod:`jaxrace.perception.events`, the builders
+the simulated sensors use too) and :func:`run_events` feeds them to the tracker. Replays are
 causal: the estimate after an event uses that event and earlier ones only. The RTS smoother
 (:func:`rts_smooth`) is offline and reported separately, never as the filter.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import ukf as U
+from jaxrace.geometry import wrap_angle
+
+from . import ukf
+from .events import Event, camera_event, depth_is_valid, lidar_event
 from .settings import REAL_CAR, PoseSettings
 
 __all__ = [
@@ -37,15 +39,11 @@ __all__ = [
     "LOG_COLUMNS",
     "PAPER_ROWS",
     "PAPER_TABLE",
-    "Event",
     "PoseLog",
     "Replay",
     "calibrate",
-    "camera_event",
     "cross_validate",
-    "depth_is_valid",
     "evaluate_log",
-    "lidar_event",
     "log_events",
     "parse_rows",
     "plot_log",
@@ -169,59 +167,6 @@ def parse_rows(rows, n: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- events
-@dataclass(frozen=True)
-class Event:
-    """One sensor reading for the tracker. ``Z`` (K, NZ), ``valid`` (K,), ``mask`` (NZ,); see
-    :func:`jaxrace.perception.ukf.tracker_step`. ``row``: source row (-1 if none)."""
-
-    t: float
-    sensor: int
-    Z: np.ndarray
-    valid: np.ndarray
-    mask: np.ndarray
-    row: int = -1
-
-
-def lidar_event(t: float, centres, row: int = -1, max_candidates: int | None = None) -> Event:
-    """LiDAR event from candidate box centres (K, 2) [m, LiDAR frame]; K may be 0 (no
-    detection). ``max_candidates`` pads/truncates K to a fixed size (for batching)."""
-    c = np.asarray(centres, dtype=float).reshape(-1, 2)
-    k = len(c) if max_candidates is None else max_candidates
-    k = max(k, 1)
-    Z = np.zeros((k, U.NZ))
-    m = min(len(c), k)
-    Z[:m, :2] = c[:m]
-    valid = np.zeros(k, bool)
-    valid[:m] = np.all(np.isfinite(c[:m]), axis=1)
-    Z[~valid] = 0.0
-    return Event(float(t), U.LIDAR, Z, valid, np.array([True, True, False]), row)
-
-
-def depth_is_valid(r_yolo: float, depth: float, s: PoseSettings = REAL_CAR) -> bool:
-    """Depth reading usable: finite, not the repeated YOLO range (``depth == r_yolo`` exactly
-    is the logger's fallback), at least ``s.depth_min`` and within ``s.depth_ratio`` x YOLO."""
-    if not (np.isfinite(depth) and depth > 0):
-        return False
-    if depth == r_yolo or depth < s.depth_min:
-        return False
-    if np.isfinite(r_yolo) and r_yolo > 0:
-        lo, hi = s.depth_ratio
-        return bool(lo * r_yolo <= depth <= hi * r_yolo)
-    return True
-
-
-def camera_event(t: float, r_yolo: float, bearing: float, depth: float = math.nan,
-                 s: PoseSettings = REAL_CAR, row: int = -1) -> Event:
-    """Camera event from one detection: YOLO range [m] (NaN/<=0 = none), bearing [rad] and
-    depth at the box centre [m] (NaN = none; validity by :func:`depth_is_valid`). A NaN
-    bearing means no detection (``valid`` false)."""
-    has_y = bool(np.isfinite(r_yolo) and r_yolo > 0)
-    has_d = depth_is_valid(r_yolo, depth, s)
-    ok = bool(np.isfinite(bearing)) and (has_y or has_d)
-    Z = np.array([[r_yolo if has_y else 0.0, bearing if ok else 0.0, depth if has_d else 0.0]])
-    return Event(float(t), U.CAMERA, Z, np.array([ok]), np.array([has_y, True, has_d]), row)
-
-
 def log_events(log: PoseLog, s: PoseSettings = REAL_CAR, upto: int | None = None) -> list:
     """Events of data rows ``0..upto-1`` in timestamp order, times relative to the first row."""
     t0 = log.t[0]
@@ -265,11 +210,11 @@ def _transition_matrix(dt: float, s: PoseSettings) -> np.ndarray:
     if s.motion_model != "cv":
         raise ValueError(f"the RTS smoother needs the linear motion_model 'cv', got "
                          f"{s.motion_model!r}")
-    return U.cv_transition(np.eye(U.state_dim(s)), dt, s.v_damping).T
+    return ukf.cv_transition(np.eye(ukf.state_dim(s)), dt, s.v_damping).T
 
 
 def _nan_state(s):
-    n = U.state_dim(s)
+    n = ukf.state_dim(s)
     return np.full(n, np.nan), np.full((n, n), np.nan)
 
 
@@ -287,8 +232,8 @@ def run_events(events: Iterable[Event], s: PoseSettings = REAL_CAR, output_times
     ts = np.array([e.t for e in events])
     if np.any(np.diff(ts) < 0):
         raise ValueError("run_events: events are not in time order")
-    state = U.init_state(s)
-    n_x = U.state_dim(s)
+    state = ukf.init_state(s)
+    n_x = ukf.state_dim(s)
     out = {k: [] for k in ("x", "P", "xp", "Pp", "F", "acc", "re", "d2", "du")}
     outq = [] if output_times is None else np.asarray(output_times, dtype=float)
     oi = 0
@@ -296,26 +241,26 @@ def run_events(events: Iterable[Event], s: PoseSettings = REAL_CAR, output_times
     for i, e in enumerate(events):
         while output_times is not None and oi < len(outq) and outq[oi] < e.t:
             if bool(state.initialized):
-                xo, Po = U.tracker_predict(state, outq[oi], s)
+                xo, Po = ukf.tracker_predict(state, outq[oi], s)
             else:
                 xo, Po = _nan_state(s)
             ox.append(xo)
             oP.append(Po)
             oi += 1
         ego = None if egos is None else egos[i]
-        xpr, Ppr = (U.tracker_predict(state, e.t, s, ego) if bool(state.initialized)
+        xpr, Ppr = (ukf.tracker_predict(state, e.t, s, ego) if bool(state.initialized)
                     else (_nan_state(s)))
         F = (_transition_matrix(max(e.t - float(state.t), 0.0), s) if s.motion_model == "cv"
              else np.full((n_x, n_x), np.nan))  # for the smoother (linear models only)
         if ego is not None:
-            F = F @ U.ego_transform(np.asarray(ego, float), U.state_dim(s))
-        state, x, P, info = U.tracker_step(state, e.t, e.sensor, e.Z, e.valid, e.mask, s, ego)
+            F = F @ ukf.ego_transform(np.asarray(ego, float), ukf.state_dim(s))
+        state, x, P, info = ukf.tracker_step(state, e.t, e.sensor, e.Z, e.valid, e.mask, s, ego)
         for k, v in (("x", x), ("P", P), ("xp", xpr), ("Pp", Ppr), ("F", F),
                      ("acc", bool(info.accepted)), ("re", bool(info.reinit)),
                      ("d2", float(info.d2)), ("du", bool(info.depth_used))):
             out[k].append(v)
     while output_times is not None and oi < len(outq):
-        xo, Po = U.tracker_predict(state, outq[oi], s)
+        xo, Po = ukf.tracker_predict(state, outq[oi], s)
         ox.append(xo)
         oP.append(Po)
         oi += 1
@@ -451,7 +396,7 @@ def sensor_fit(log: PoseLog, s: PoseSettings = REAL_CAR, use=None,
     def lres(m):
         m = tuple(lidar_mount) if fixed_lidar else (m if lidar_mount == "full"
                                                    else (0.0, 0.0, m[0]))
-        return (U.to_sensor_frame(p, m) - z).ravel()
+        return (ukf.to_sensor_frame(p, m) - z).ravel()
 
     if fixed_lidar:
         ml = tuple(lidar_mount)
@@ -466,8 +411,8 @@ def sensor_fit(log: PoseLog, s: PoseSettings = REAL_CAR, use=None,
 
     def bres(q):
         m = tuple(camera_mount) if camera_mount is not None else (q[0], 0.0, q[1])
-        qq = U.to_sensor_frame(pc, m)
-        return U.wrap_angle(np.arctan2(qq[:, 1], qq[:, 0]) - th)
+        qq = ukf.to_sensor_frame(pc, m)
+        return wrap_angle(np.arctan2(qq[:, 1], qq[:, 0]) - th)
 
     if camera_mount is None:
         qb = least_squares(bres, np.zeros(2)).x
@@ -476,7 +421,7 @@ def sensor_fit(log: PoseLog, s: PoseSettings = REAL_CAR, use=None,
         qb = None
         cm = tuple(float(v) for v in camera_mount)
     bsig = float(np.sqrt(np.mean(bres(qb) ** 2)))
-    rc = np.hypot(*U.to_sensor_frame(pc, cm).T)
+    rc = np.hypot(*ukf.to_sensor_frame(pc, cm).T)
     rd = np.array([depth_is_valid(a, b, s) for a, b in zip(log.rgb[ci], log.depth[ci])])
     d_res = rc[rd] - log.depth[ci][rd]
     depth_offset = float(np.mean(d_res))

@@ -1,6 +1,13 @@
-"""Opponent-pose estimator settings: one frozen dataclass, defaults = the real car (calibrated).
+"""Opponent-pose estimator settings, real car and simulation together.
 
-No JAX, no scipy: imported by the car. Units: m, rad, s; variances as noted.
+* :class:`PoseSettings` (the tracker: UKF, gates, sensor models) with :data:`REAL_CAR` (the
+  calibrated defaults, below) and :data:`SIM_SETTINGS` (the simulated car's fitted sensors).
+* :class:`SimSensors` (:data:`SIM_SENSORS`): the simulated car's sensors (rates, noise, the
+  camera :data:`SIM_CAMERA` with its range model :data:`SIM_RANGE_MODEL`, the LiDAR detector)
+  and how the estimator uses odometry; :data:`LIDAR_ANGLE_MIN` / :data:`LIDAR_ANGLE_INC` the
+  beams of the full scan.
+
+No JAX, no scipy: imported by the car. Units: m, rad, s, Hz; variances as noted.
 
 How the defaults were obtained (CALIBRATION)
 -------------------------------------------
@@ -15,11 +22,8 @@ paper's run, is kept for scoring), by ``jaxrace.perception.logs.calibrate``; re-
    by maximum likelihood, LiDAR and bearing noise as residual RMS.
 2. Structure and noise hyperparameters by grid search (``logs.CALIB_GRID``, 72 points)
    minimising the causal filter's RMSE x + y under 2-fold blocked cross-validation in time
-   (fit on one half of the run, score the other). The in-sample RMSE prefers trusting the
-   camera ranges fully; cross-validation shows their bias drifts between the near and far half
-   and picks online range-bias states and a rotation-only LiDAR mount instead
-   (chosen: lidar_mount "yaw", bias_states True, range_inflation 0, q_acc 3e-4, q_bias 1e-4;
-   CV RMSE 0.0504 / 0.0493 m).
+   (fit on one half of the run, score the other): online range-bias states, a rotation-only
+   LiDAR mount, q_acc 3e-4, q_bias 1e-4 (why: docs/decisions.md).
 3. Sensor models refitted on the whole log with those choices.
 Not calibrated (engineering defaults): sigma-point parameters, initial covariance, gates
 (chi-square 99 %), depth validity rules (the paper's), recovery parameters, ``q_pos``.
@@ -31,7 +35,28 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-__all__ = ["CALIBRATED_FIELDS", "REAL_CAR", "PoseSettings"]
+from jaxrace.observation.layout import FOV, NUM_BEAMS_FULL
+
+from .camera import CameraParams
+from .lidar_detect import DetectorParams
+
+__all__ = [
+    "CALIBRATED_FIELDS",
+    "EGO_MOTION",
+    "LIDAR_ANGLE_INC",
+    "LIDAR_ANGLE_MIN",
+    "REAL_CAR",
+    "SIM_CAMERA",
+    "SIM_RANGE_MODEL",
+    "SIM_SENSORS",
+    "SIM_SETTINGS",
+    "PoseSettings",
+    "SimSensors",
+]
+
+LIDAR_ANGLE_MIN = -FOV / 2                    # first beam of the full scan [rad]
+LIDAR_ANGLE_INC = FOV / (NUM_BEAMS_FULL - 1)  # beam increment [rad]
+EGO_MOTION = ("none", "world", "corotating")  # SimSensors.ego_motion
 
 
 @dataclass(frozen=True)
@@ -120,3 +145,83 @@ CALIBRATED_FIELDS = (
 )
 
 REAL_CAR = PoseSettings()
+
+
+# Simulation estimator settings (NOT the real car's calibration). Sensor models (lidar_*,
+# camera_mount, bearing_sigma, depth_*, yolo_*) fitted by logs.sensor_fit on simulated
+# calibration episodes: study.calibrate_sim_settings(20, seed=1000) on the shared Spielberg map
+# (`scripts/estimate_pose.py --calibrate --episodes 20`). Coordinated turn in the
+# odometry-compensated frame (ego_motion "world"): the opponent's own speed and turn rate are
+# nearly constant between detections; q_acc / q_omega chosen on a grid (docs/decisions.md).
+# No bias states (the simulation has no drifting biases); v0_sigma: the opponent's speed differs
+# from the ego's by up to ~1 m/s; only the camera, which identifies the car, starts a track.
+SIM_SETTINGS = REAL_CAR.replace(
+    motion_model="ct", q_acc=0.001, q_omega=0.03,
+    q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
+    lost_timeout=4.0,
+    lidar_mount=(0.071444, 0.0042220, -0.0013569), lidar_sigma=0.040547,
+    camera_mount=(0.15, 0.0, 0.0), bearing_sigma=0.012835, depth_offset=0.29066,
+    depth_sigma0=0.039348, depth_sigma_r2=0.0040300, yolo_bias=0.0095658,
+    yolo_sigma0=0.036229, yolo_sigma_r2=0.018627)
+
+# Camera on the simulated car: 0.15 m ahead of the base, 0.12 m up, looking forward; noise like
+# the real car's calibration (REAL_CAR): YOLO range std ~0.1-0.2 m at 2-3 m (box edges 3 px),
+# bearing std ~0.012 rad (box centre jitter 5 px), depth std 0.045 + 0.004 d^2 m.
+SIM_CAMERA = CameraParams(
+    mount=(0.15, 0.0, 0.12, 0.0), pixel_sigma=3.0, center_sigma=5.0, miss_prob=0.05,
+    false_positive_rate=0.02, depth_dropout=0.1, depth_sigma0=0.045, depth_sigma_r2=0.004)
+
+# ``a / (h + b) + c`` [m from px] for SIM_CAMERA: study.fit_sim_range_model(SIM_CAMERA, seed=0).
+SIM_RANGE_MODEL = (227.67041, 23.753362, -0.27493861)
+
+
+@dataclass(frozen=True)
+class SimSensors:
+    """The simulated car's sensors (rates, noise, mounts) and how the estimator uses odometry.
+
+    * LiDAR: the detector runs at ``lidar_rate`` on the full scan (range noise ``lidar_noise``,
+      the LiDAR ``lidar_offset`` forward of the base); each detection gets an extra Gaussian
+      error ``lidar_centre_sigma`` per axis: the ray-cast scan alone gives ~0.01 m centres,
+      the real car's detector is off by ~0.05 m (REAL_CAR.lidar_sigma; motion during the scan,
+      latency, real returns); 0 gives the ideal detector.
+    * Camera at ``camera_rate``: :func:`camera.simulate_detection` with ``camera`` and the range
+      model ``range_model``; with ``occlusion`` a car hidden behind a wall (checked on the
+      LiDAR scan) is not seen.
+    * Odometry: pose increments with white noise ``odom_noise`` (speed [m/s], yaw rate
+      [rad/s]); ``ego_motion`` how the estimator uses it: ``"world"`` (the velocity state is
+      the opponent's own velocity in the current ego frame), ``"corotating"`` (the track moves
+      with the ego but keeps its ego-frame velocity; constant-velocity model only) or
+      ``"none"`` (ego motion left to the process noise, the paper's).
+    """
+
+    lidar_rate: float = 1.5           # detector output rate [Hz]
+    lidar_noise: float = 0.01         # scan range noise std [m]
+    lidar_offset: float = 0.05        # LiDAR forward of the base [m]
+    lidar_centre_sigma: float = 0.04  # extra detection error per axis [m]
+    camera_rate: float = 2.5          # camera detector rate [Hz]
+    camera: CameraParams = SIM_CAMERA
+    range_model: tuple = SIM_RANGE_MODEL
+    odom_noise: tuple = (0.02, 0.02)  # odometry noise std (speed [m/s], yaw rate [rad/s])
+    ego_motion: str = "world"         # odometry use: one of EGO_MOTION
+    occlusion: bool = True            # the camera does not see through walls
+    detector: DetectorParams = DetectorParams(max_missing=2)
+
+    def __post_init__(self):
+        for name in ("lidar_rate", "camera_rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ValueError(f"SimSensors.{name} must be a finite number > 0, got {v!r}")
+        if self.ego_motion not in EGO_MOTION:
+            raise ValueError(f"SimSensors.ego_motion must be one of {EGO_MOTION}, "
+                             f"got {self.ego_motion!r}")
+        if self.lidar_noise < 0 or min(self.odom_noise) < 0 or self.lidar_centre_sigma < 0:
+            raise ValueError("SimSensors noise levels must be >= 0")
+        if len(self.range_model) != 3:
+            raise ValueError("SimSensors.range_model must be (a, b, c)")
+
+    def replace(self, **kw) -> SimSensors:
+        """Copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **kw)
+
+
+SIM_SENSORS = SimSensors()

@@ -1,10 +1,10 @@
 """Unscented Kalman filter for the opponent pose, written once over an array namespace ``xp``.
 
 Every function takes ``xp`` (``numpy`` or ``jax.numpy``) and is pure: the same code runs on the
-car (numpy only; this module imports no JAX at top level) and in the vmapped simulation study
-(``jax.jit`` / ``jax.vmap`` over thousands of filters; use float64 via ``jax.enable_x64(True)``
-(jax 0.10; older: ``jax.experimental.enable_x64()``) when comparing with filterpy). There is no Python control flow
-on array values: branches are ``xp.where`` selections.
+car (numpy only; this module never imports JAX) and under ``jax.jit`` / ``jax.vmap`` with
+``xp=jax.numpy`` over thousands of filters (use float64 via ``jax.enable_x64(True)`` (jax 0.10;
+older: ``jax.experimental.enable_x64()``) when comparing with filterpy). There is no Python
+control flow on array values: branches are ``xp.where`` selections.
 
 Conventions
 -----------
@@ -56,6 +56,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from jaxrace.geometry import rotation, to_local, to_world, wrap_angle
+
 LIDAR = 0
 CAMERA = 1
 NZ = 3  # fixed measurement length (see module docstring)
@@ -85,7 +87,6 @@ __all__ = [
     "h_yolo",
     "init_from_measurement",
     "init_state",
-    "jax_tracker_step",
     "kin_dim",
     "mahalanobis2",
     "measurement_noise",
@@ -101,16 +102,10 @@ __all__ = [
     "ukf_predict",
     "ukf_update",
     "unscented_transform",
-    "wrap_angle",
 ]
 
 
 # --------------------------------------------------------------------------- basic pieces
-def wrap_angle(a, xp=np):
-    """Wrap angles [rad] to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def merwe_weights(n: int, alpha: float, beta: float, kappa: float, xp=np):
     """Scaled-UT weights ``(Wm, Wc)`` (each shape (2n+1,)) for state dimension ``n``."""
     if n < 1:
@@ -148,11 +143,11 @@ def unscented_transform(sigmas, Wm, Wc, noise_cov=None, angle_mask=None, xp=np):
     mean = Wm @ sigmas
     if angle_mask is not None:
         ref = sigmas[0]
-        d = wrap_angle(sigmas - ref[None, :], xp)
-        mean = xp.where(angle_mask, wrap_angle(ref + Wm @ d, xp), mean)
+        d = wrap_angle(sigmas - ref[None, :])
+        mean = xp.where(angle_mask, wrap_angle(ref + Wm @ d), mean)
     y = sigmas - mean[None, :]
     if angle_mask is not None:
-        y = xp.where(angle_mask[None, :], wrap_angle(y, xp), y)
+        y = xp.where(angle_mask[None, :], wrap_angle(y), y)
     cov = (y * Wc[:, None]).T @ y
     if noise_cov is not None:
         cov = cov + noise_cov
@@ -201,7 +196,7 @@ def predict_measurement(x, P, hx: Callable, R, alpha=1.0, beta=2.0, kappa=0.0,
     zp, S = unscented_transform(zs, Wm, Wc, R, angle_mask, xp)
     dz = zs - zp[None, :]
     if angle_mask is not None:
-        dz = xp.where(angle_mask[None, :], wrap_angle(dz, xp), dz)
+        dz = xp.where(angle_mask[None, :], wrap_angle(dz), dz)
     Pxz = ((chi - x[None, :]) * Wc[:, None]).T @ dz
     return zp, S, Pxz
 
@@ -209,7 +204,7 @@ def predict_measurement(x, P, hx: Callable, R, alpha=1.0, beta=2.0, kappa=0.0,
 def _residual(z, zp, angle_mask, xp):
     y = z - zp
     if angle_mask is not None:
-        y = xp.where(angle_mask, wrap_angle(y, xp), y)
+        y = xp.where(angle_mask, wrap_angle(y), y)
     return y
 
 
@@ -348,9 +343,8 @@ def ego_motion_compensate(x, P, ego, xp=np):
 
 def ego_transform(ego, n=NX, xp=np):
     """Linear part (n, n) of :func:`ego_motion_compensate`: blockdiag(R, R, I)."""
-    c, s = xp.cos(ego[2]), xp.sin(ego[2])
-    Rm = xp.stack([xp.stack([c, s]), xp.stack([-s, c])])
-    Z = xp.zeros((2, 2)) + 0.0 * c
+    Rm = rotation(ego[2], xp).T  # R(-dyaw)
+    Z = xp.zeros((2, 2)) + 0.0 * ego[2]
     nb = n - NX
     rows = [xp.concatenate([Rm, Z, xp.zeros((2, nb))], axis=1),
             xp.concatenate([Z, Rm, xp.zeros((2, nb))], axis=1)]
@@ -362,17 +356,12 @@ def ego_transform(ego, n=NX, xp=np):
 def to_sensor_frame(p, mount, xp=np):
     """Points (..., 2) in base frame -> sensor frame for ``mount = (x, y, yaw)`` [m, m, rad]
     (the sensor's pose in the base frame)."""
-    c, s = xp.cos(mount[2]), xp.sin(mount[2])
-    dx = p[..., 0] - mount[0]
-    dy = p[..., 1] - mount[1]
-    return xp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    return to_local(p, xp.asarray(mount), xp)
 
 
 def from_sensor_frame(q, mount, xp=np):
     """Inverse of :func:`to_sensor_frame`."""
-    c, s = xp.cos(mount[2]), xp.sin(mount[2])
-    return xp.stack([mount[0] + c * q[..., 0] - s * q[..., 1],
-                     mount[1] + s * q[..., 0] + c * q[..., 1]], axis=-1)
+    return to_world(q, xp.asarray(mount), xp)
 
 
 def h_lidar(sig, mount=(0.0, 0.0, 0.0), xp=np):
@@ -421,7 +410,7 @@ def gate_candidates(zp, S, Z, valid, threshold, angle_mask=None, mask=None, xp=n
     """
     Y = Z - zp[None, :]
     if angle_mask is not None:
-        Y = xp.where(angle_mask[None, :], wrap_angle(Y, xp), Y)
+        Y = xp.where(angle_mask[None, :], wrap_angle(Y), Y)
     if mask is not None:
         Y = xp.where(mask[None, :], Y, 0.0)
         S = _masked_S(S, mask, xp)
@@ -619,16 +608,3 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     info = StepInfo(accepted=accept, reinit=reinit, index=k, d2=d2, zp=zp,
                     depth_used=(~is_lidar) & accept & umask[2])
     return new, x_new, P_new, info
-
-
-def jax_tracker_step(s):
-    """``jax.jit``-compiled :func:`tracker_step` for settings ``s`` with ``xp=jax.numpy``:
-    ``step(state, t, sensor, Z, valid, mask, ego)`` (``ego`` a 3-vector, zeros if unknown);
-    vmap it over a batch of states and events. Imports JAX lazily."""
-    import jax
-    import jax.numpy as jnp
-
-    def step(state, t, sensor, Z, valid, mask, ego):
-        return tracker_step(state, t, sensor, Z, valid, mask, s, ego, jnp)
-
-    return jax.jit(step)

@@ -1,9 +1,9 @@
-"""Simulated opponent-pose study (jaxrace.perception.sim): sensor streams, fused vs single
-sensors, wall lock, the closed-loop estimator and the --episodes JSON of the script."""
+"""Simulated opponent-pose study (jaxrace.perception.study) and the closed-loop estimator
+(jaxrace.perception.estimator): sensor streams, fused vs single sensors, wall lock, and the
+--episodes JSON of the script."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import subprocess
@@ -13,42 +13,45 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxrace.perception import lidar_detect as D
-from jaxrace.perception import sim as S
+from jaxrace.perception import estimator, lidar_detect, study
+from jaxrace.perception.settings import SimSensors
 
 REPO = Path(__file__).resolve().parents[1]
-CFG = S.SimConfig(duration=12.0)
+CFG = study.SimConfig(duration=12.0)
 N_EP = 3
 
 
 @pytest.fixture(scope="module")
 def episodes(ring_yaml):
-    return S.simulate_episodes(N_EP, str(ring_yaml), CFG, seed=0)
+    return study.simulate_episodes(N_EP, str(ring_yaml), CFG, seed=0)
 
 
 @pytest.fixture(scope="module")
 def results(episodes):
-    return [S.process_episode(ep, CFG, seed=i) for i, ep in enumerate(episodes)]
+    return [study.process_episode(ep, CFG, seed=i) for i, ep in enumerate(episodes)]
 
 
 def test_sensor_ticks_rate_and_phase():
     t = np.arange(1, 401) * 0.05  # 20 s at the 20 Hz control rate
     for rate in (1.0, 1.5, 2.5, 10.0):
-        n = int(S.sensor_ticks(t, rate, 0.1).sum())
+        n = int(study.sensor_ticks(t, rate, 0.1).sum())
         assert abs(n - rate * 20) <= 1, (rate, n)
-    tick = S.sensor_ticks(t, 2.0, 0.3)
+    tick = study.sensor_ticks(t, 2.0, 0.3)
     assert not tick[t < 0.3 - 1e-9].any() and tick[np.argmin(np.abs(t - 0.3))]
 
 
 def test_simconfig_rejects_bad_input():
     with pytest.raises(ValueError, match="lidar_rate"):
-        S.SimConfig(lidar_rate=0.0)
+        SimSensors(lidar_rate=0.0)
     with pytest.raises(ValueError, match="exceeds the control rate"):
-        S.SimConfig(camera_rate=50.0)
+        study.SimConfig(sensors=SimSensors(camera_rate=50.0))
     with pytest.raises(ValueError, match="ego_motion"):
-        S.SimConfig(ego_motion="odometry")
+        SimSensors(ego_motion="odometry")
+    with pytest.raises(ValueError, match="output_rate"):
+        study.SimConfig(output_rate=50.0)
+    assert study.SimConfig().replace(camera_rate=2.0, duration=3.0).sensors.camera_rate == 2.0
     with pytest.raises(ValueError, match="gap_band"):
-        S.SimConfig(gap_band=(0.5, 2.0))
+        study.SimConfig(gap_band=(0.5, 2.0))
 
 
 def test_breakpoints_split_across_missing_beams():
@@ -57,8 +60,8 @@ def test_breakpoints_split_across_missing_beams():
     a = idx * 0.0044
     r = np.r_[np.full(5, 9.9), np.full(15, 2.7)]
     pts = np.c_[r * np.cos(a), r * np.sin(a)]
-    joined = D.adaptive_breakpoints(pts, a)
-    split = D.adaptive_breakpoints(pts, a, index=idx, max_missing=2)
+    joined = lidar_detect.adaptive_breakpoints(pts, a)
+    split = lidar_detect.adaptive_breakpoints(pts, a, index=idx, max_missing=2)
     assert joined[4] == joined[5]  # the plain detector bridges the 25-beam hole
     assert split[4] != split[5] and len(np.unique(split[5:])) == 1
 
@@ -67,8 +70,8 @@ def test_streams_have_configured_rates(episodes, results):
     for ep, r in zip(episodes, results):
         dur = ep.t[-1] - ep.t[0] + CFG.control_dt
         c = r.counts
-        assert abs(c["lidar_events"] - CFG.lidar_rate * dur) <= 1.0
-        assert abs(c["camera_events"] - CFG.camera_rate * dur) <= 1.0
+        assert abs(c["lidar_events"] - CFG.sensors.lidar_rate * dur) <= 1.0
+        assert abs(c["camera_events"] - CFG.sensors.camera_rate * dur) <= 1.0
         assert abs(len(r.out_t) - CFG.output_rate * dur) <= 1.0
         assert np.allclose(np.diff(r.out_t), 1.0 / CFG.output_rate, atol=1e-3)
         # the opponent is seen: most LiDAR scans hold it, most camera frames detect it
@@ -83,7 +86,7 @@ def test_fused_vs_single_sensors_and_no_wall_lock(results):
     output (also predicted up to 0.7 s past the last detection) beats YOLO and stays within
     1.3x of the best single sensor per axis (issue 7: on the study's tracks it does not beat
     every sensor in every axis at 10 Hz; see the closing note)."""
-    summ = S.summarize(results, cfg=CFG)
+    summ = study.summarize(results, cfg=CFG)
     rm = summ["rmse"]
     for name, v in summ["paired"].items():
         assert v["n"] > 10, (name, v)
@@ -99,18 +102,18 @@ def test_fused_vs_single_sensors_and_no_wall_lock(results):
     assert n["ukf"] + n["ukf_warmup"] >= 0.95 * sum(len(r.out_t) for r in results)
     assert summ["ukf_when_ok"][0] <= rm["ukf"][0] + 1e-9 or summ["ok_share"] > 0.9
     with pytest.raises(ValueError, match="warmup_s"):
-        S.summarize(results, cfg=CFG, warmup_s=-1.0)
+        study.summarize(results, cfg=CFG, warmup_s=-1.0)
 
 
 def test_ct_needs_world_ego_motion():
     with pytest.raises(ValueError, match="corotating"):
-        S.OpponentEstimator(cfg=dataclasses.replace(CFG, ego_motion="corotating"))
+        estimator.OpponentEstimator(sensors=CFG.sensors.replace(ego_motion="corotating"))
 
 
 def test_closed_loop_estimator_close_to_truth(episodes):
     ep = episodes[0]
-    pose, vel, ok = S.estimated_opponent_states(ep.t, ep.scan, ep.ego, ep.ego_vel, ep.opp,
-                                                cfg=CFG, seed=3)
+    pose, vel, ok = estimator.estimated_opponent_states(ep.t, ep.scan, ep.ego, ep.ego_vel,
+                                                        ep.opp, sensors=CFG.sensors, seed=3)
     assert pose.shape == (len(ep.t), 3) and vel.shape == (len(ep.t), 3) and ok.shape == (len(ep.t),)
     assert np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))
     assert ok[20:].mean() > 0.9
@@ -121,18 +124,19 @@ def test_closed_loop_estimator_close_to_truth(episodes):
     speed_err = np.abs(vel[ok, 0] - np.hypot(ep.opp_vel[ok, 0], ep.opp_vel[ok, 1]))
     assert np.median(speed_err) < 0.25
     # step-by-step interface gives the same as the batch helper
-    est = S.OpponentEstimator(cfg=CFG, seed=3)
+    est = estimator.OpponentEstimator(sensors=CFG.sensors, seed=3)
     for k in range(40):
         p, v, o = est.update(ep.t[k], ep.scan[k], ep.ego[k], ep.ego_vel[k], ep.opp[k])
     assert np.allclose(p, pose[39]) and np.allclose(v, vel[39]) and o == ok[39]
     with pytest.raises(ValueError, match="ego_poses"):
-        S.estimated_opponent_states(ep.t, ep.scan, ep.ego[:-1])
+        estimator.estimated_opponent_states(ep.t, ep.scan, ep.ego[:-1])
 
 
 def test_calibration_recovers_known_mounts(episodes):
-    s, fit = S.calibrate_sim_settings(episodes, cfg=CFG, seed=5)
-    assert fit["camera_mount"] == (CFG.camera.mount[0], CFG.camera.mount[1], CFG.camera.mount[3])
-    assert abs(fit["lidar_mount"][0] - CFG.lidar_offset) < 0.05
+    s, fit = study.calibrate_sim_settings(episodes, cfg=CFG, seed=5)
+    mount = CFG.sensors.camera.mount
+    assert fit["camera_mount"] == (mount[0], mount[1], mount[3])
+    assert abs(fit["lidar_mount"][0] - CFG.sensors.lidar_offset) < 0.05
     assert 0.02 < fit["lidar_sigma"] < 0.08
     assert abs(fit["yolo_bias"]) < 0.1 and 0.2 < fit["depth_offset"] < 0.4
     a, b, c = fit["range_model"]
