@@ -155,6 +155,16 @@ def test_range_model_fit_and_depth():
         camera.fit_range_model([10.0, 20.0], [1.0, 2.0])
 
 
+def test_range_model_fit_recovers_exact_model():
+    """Noise-free samples of d = a / (h + b) + c give back (a, b, c); bounds hold."""
+    h = np.linspace(12.0, 220.0, 30)
+    for a, b, c in ((120.0, 2.0, 0.3), (300.0, -8.0, -0.5), (90.0, 40.0, 0.0)):
+        fit = camera.fit_range_model(h, a / (h + b) + c)
+        assert np.allclose(fit, (a, b, c), rtol=1e-5, atol=1e-5), fit
+    fit = camera.fit_range_model(h, -1.0 / (h + 1.0))  # decreasing with range: a clamps to 0
+    assert fit[0] == 0.0 and abs(fit[2]) <= 5.0
+
+
 def test_camera_noise_miss_and_dropout():
     p = camera.CameraParams(miss_prob=0.3, depth_dropout=0.5, false_positive_rate=0.0)
     rng = np.random.default_rng(1)

@@ -146,11 +146,43 @@ def range_from_height(h, abc):
     return a / (np.asarray(h, float) + b) + c
 
 
-def fit_range_model(heights, distances, p0=None) -> tuple:
-    """Least-squares ``(a, b, c)`` of ``d = a / (h + b) + c`` from (box height [px], true
-    distance [m]) samples (scipy). Needs at least 3 samples with positive heights."""
-    from scipy.optimize import least_squares
+# bounds of the range-model fit: a >= 0, -0.9 h_min <= b <= 1e3 px, |c| <= 5 m
+_RANGE_B_MAX = 1e3
+_RANGE_C_MAX = 5.0
 
+
+def _range_fit_ac(u, d):
+    """Least squares ``(a, c)`` of ``d = a u + c`` with ``a >= 0``, ``|c| <= 5``: returns
+    ``(sse, a, c)`` (the unconstrained solution, else the best on the bounds)."""
+    um, dm = u.mean(), d.mean()
+    suu = float(np.sum((u - um) ** 2))
+    a = float(np.sum((u - um) * (d - dm))) / suu if suu > 0 else 0.0
+    c = float(dm - a * um)
+    if a >= 0.0 and abs(c) <= _RANGE_C_MAX:
+        cands = [(a, c)]
+    else:
+        uu = float(u @ u)
+        cands = [(0.0, float(np.clip(dm, -_RANGE_C_MAX, _RANGE_C_MAX)))]
+        cands += [(max(0.0, float(u @ (d - cb)) / uu), cb) for cb in (-_RANGE_C_MAX,
+                                                                        _RANGE_C_MAX)]
+    best = None
+    for a, c in cands:
+        r = a * u + c - d
+        sse = float(r @ r)
+        if best is None or sse < best[0]:
+            best = (sse, a, c)
+    return best
+
+
+def fit_range_model(heights, distances) -> tuple:
+    """Least-squares ``(a, b, c)`` of ``d = a / (h + b) + c`` from (box height [px], true
+    distance [m]) samples, within ``a >= 0``, ``-0.9 min(h) <= b <= 1000``, ``|c| <= 5``.
+    Needs at least 3 samples with positive heights.
+
+    numpy only (the car imports this module): for a fixed ``b`` the model is linear in
+    ``(a, c)``, so ``b`` is found by a 1-D search (a grid dense near the pole ``b = -min(h)``,
+    then golden-section between the best point's neighbours) over the best ``(a, c)``.
+    """
     h = np.asarray(heights, float).ravel()
     d = np.asarray(distances, float).ravel()
     if h.shape != d.shape:
@@ -160,13 +192,30 @@ def fit_range_model(heights, distances, p0=None) -> tuple:
         raise ValueError(f"fit_range_model needs >= 3 valid (height, distance) samples, "
                          f"got {int(ok.sum())}")
     h, d = h[ok], d[ok]
-    x0 = np.array([np.median(h * d), 0.0, 0.0]) if p0 is None else np.asarray(p0, float)
-
-    def res(q):
-        return q[0] / (h + q[1]) + q[2] - d
-
-    r = least_squares(res, x0, bounds=([0.0, -0.9 * h.min(), -5.0], [np.inf, 1e3, 5.0]))
-    return tuple(float(v) for v in r.x)
+    lo = -0.9 * h.min()
+    sse = lambda b: _range_fit_ac(1.0 / (h + b), d)[0]
+    grid = lo + np.geomspace(1e-3 * h.min(), _RANGE_B_MAX - lo, 400)
+    grid[-1] = _RANGE_B_MAX
+    k = int(np.argmin([sse(b) for b in grid]))
+    x0 = grid[k - 1] if k else lo
+    x1 = grid[k + 1] if k + 1 < len(grid) else _RANGE_B_MAX
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    p, q = x1 - g * (x1 - x0), x0 + g * (x1 - x0)
+    fp, fq = sse(p), sse(q)
+    for _ in range(200):
+        if x1 - x0 < 1e-12 * max(1.0, abs(x0)):
+            break
+        if fp <= fq:
+            x1, q, fq = q, p, fp
+            p = x1 - g * (x1 - x0)
+            fp = sse(p)
+        else:
+            x0, p, fp = p, q, fq
+            q = x0 + g * (x1 - x0)
+            fq = sse(q)
+    b = p if fp <= fq else q
+    _, a, c = _range_fit_ac(1.0 / (h + b), d)
+    return (a, float(b), c)
 
 
 @lru_cache(maxsize=8)
