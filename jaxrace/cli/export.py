@@ -32,7 +32,7 @@ def random_inputs(track: str, seed: int, hidden, head_scale: float, activation: 
     import jax.numpy as jnp
 
     from jaxrace.env.core import EnvParams
-    from jaxrace.observation.builder import layout as OL
+    from jaxrace.observation import layout as OL
     from jaxrace.tracks.registry import load_trackset
     from jaxrace.train.config import Config
     from jaxrace.train.networks import ActorCritic
@@ -67,7 +67,7 @@ def _pursuit_units(p: dict, cfg, speed: float) -> None:
     """Hidden units 0/1 of every layer carry +-y of the ego's 2nd waypoint (relu pair); the
     head steers atan-free pure pursuit, steer = l 2 y / d^2 (d = 2 m), at a constant speed."""
     from jaxrace.env.core import EnvParams
-    from jaxrace.observation.builder import layout as OL
+    from jaxrace.observation import layout as OL
     from jaxrace.sim.params import VehicleParams
 
     if cfg.activation != "relu" or cfg.action_dist != "gaussian":
@@ -110,7 +110,9 @@ def verify(path: Path, inputs: dict, n: int = 1000) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("checkpoint", nargs="?", help="checkpoint directory (jaxrace.checkpoint)")
-    ap.add_argument("--out", required=True, help="output policy file (.npz)")
+    ap.add_argument("--out", help="output policy file (.npz); default DIR/policy.npz with --bundle")
+    ap.add_argument("--bundle", metavar="DIR", help="also write DIR/jaxrace_car/, the numpy-only "
+                    "car runtime (jaxrace.car.bundle), beside DIR/policy.npz")
     ap.add_argument("--track", default=None,
                     help="track whose raceline to store (default: the run's first track)")
     ap.add_argument("--no-verify", action="store_true", help="skip the JAX parity check")
@@ -123,6 +125,9 @@ def main(argv=None) -> int:
     ap.add_argument("--demo-speed", type=float, default=None,
                     help="with --random-init: pure-pursuit units at this speed (m/s)")
     args = ap.parse_args(argv)
+    if args.out is None and args.bundle is None:
+        ap.error("give --out FILE and/or --bundle DIR")
+    args.out = args.out or str(Path(args.bundle) / "policy.npz")
 
     from jaxrace.train.export import checkpoint_export_inputs, export_arrays, save_policy
 
@@ -149,6 +154,10 @@ def main(argv=None) -> int:
         if err > 1e-5:
             print("error: the exported policy does not reproduce the JAX policy", file=sys.stderr)
             return 1
+    if args.bundle is not None:
+        from jaxrace.car.bundle import write_bundle
+
+        print(f"wrote the car bundle {write_bundle(out, args.bundle)} (jaxrace_car/ + policy.npz)")
     return 0
 
 
