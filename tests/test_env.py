@@ -9,7 +9,7 @@ import pytest
 from conftest import make_ring_track
 
 from jaxrace.env.core import REWARD_TERMS, EnvConfig, RaceEnv
-from jaxrace.env.wrappers import VecEnv, episode_stats
+from jaxrace.env.wrappers import VecEnv
 from jaxrace.observation import layout as OL
 from jaxrace.tracks.registry import load_trackset
 
@@ -211,8 +211,7 @@ def test_batch_two_tracks_and_vmap_params(tmp_path):
     radius = np.hypot(st.cars.x[:, 0, 0], st.cars.x[:, 0, 1])
     assert np.all(np.where(tids == 0, np.abs(radius - 5.0), np.abs(radius - 8.0)) < 0.3)
     obs, st, r, d, info = jax.jit(venv.step)(jax.random.PRNGKey(1), st, jnp.zeros((16, 2, 2)), params)
-    stats = episode_stats(info, d)
-    assert float(stats["count"]) == 0.0
+    assert not np.asarray(d).any()
     # vmap over params: two speed caps give two different speeds
     pb = jax.tree.map(lambda x: jnp.stack([x, x]), params)
     pb = pb.replace(speed_max=jnp.array([1.0, 3.0]))
@@ -256,3 +255,52 @@ def test_obs_and_full_modes_read_the_same_beams(ring):
         obs[mode] = np.asarray(o)
     sl = slice(*OL.SCAN)
     assert np.abs(obs["obs"][..., sl] - obs["full"][..., sl]).max() < 1e-5
+
+
+# ----------------------------------------------------------------- inputs checked at the door
+
+
+def test_actions_shape_and_dtype_are_checked():
+    env = RaceEnv(EnvConfig())
+    params = env.default_params(load_trackset("default")[0])
+    _, st = env.reset(jax.random.PRNGKey(0), params)
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 2\)"):
+        env.step(jax.random.PRNGKey(0), st, jnp.zeros((2, 1)), params)  # was read as speed
+    with pytest.raises(ValueError, match="actions must have shape"):
+        env.step(jax.random.PRNGKey(0), st, jnp.zeros(4), params)
+    with pytest.raises(ValueError, match="actions must be floating point"):
+        env.step(jax.random.PRNGKey(0), st, jnp.zeros((2, 2), jnp.int32), params)
+
+
+@pytest.mark.parametrize("override, field", [
+    ({"vehicle": VehicleParams(mu=-1.0)}, "mu"),
+    ({"vehicle": VehicleParams(m=0.0)}, "m"),
+    ({"dt": float("nan")}, "dt"),
+    ({"max_time": -1.0}, "max_time"),
+    ({"speed_max": float("inf")}, "speed_max"),
+    ({"start_gap": (5.0, 1.0)}, "start_gap"),
+])
+def test_default_params_validates_every_field(override, field):
+    env = RaceEnv(EnvConfig())
+    with pytest.raises(ValueError, match=field):
+        env.default_params(load_trackset("default")[0], **override)
+
+
+def test_check_params_catches_user_made_params():
+    env = RaceEnv(EnvConfig())
+    params = env.default_params(load_trackset("default")[0])
+    with pytest.raises(ValueError, match="VehicleParams.I"):
+        env.check_params(params.replace(vehicle=params.vehicle.replace(I=-0.1)))
+
+
+def test_body_size_comes_from_the_vehicle_params():
+    """A wider car touches the wall where the default one does not (collisions use its size)."""
+    env = RaceEnv(EnvConfig())
+    tracks = load_trackset("default")[0]
+    params = env.default_params(tracks, start_lateral=0.0, start_heading=0.0)
+    _, st = env.reset(jax.random.PRNGKey(3), params)
+    # half the local width at car 0's position: a body wider than twice that hits the walls
+    wide = st.vehicle.replace(width=jnp.full((2,), 6.0))
+    wall_default, _ = env._contacts(st, st.cars, params)
+    wall_wide, _ = env._contacts(st.replace(vehicle=wide), st.cars, params)
+    assert not bool(wall_default.any()) and bool(wall_wide.all())

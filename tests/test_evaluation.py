@@ -1,4 +1,5 @@
-"""Evaluation: metrics of the baselines (checkpoint none), the report files and the last line."""
+"""Evaluation: the measured reference lap, the report files and the JSON last line, a policy end
+to end (race, solo, reference), and the closed loop through the car's ObservationBuilder."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import numpy as np
 import pytest
 
 from jaxrace.eval import evaluate as E
+from jaxrace.tracks.registry import load_trackset
+from jaxrace.train.config import Config
 
 
 def test_parse_opponent_and_driver_errors():
@@ -16,68 +19,62 @@ def test_parse_opponent_and_driver_errors():
     d = E.parse_opponent("pure_pursuit:2")
     assert d.kind == "pure_pursuit" and d.speed == 2.0
     assert E.parse_opponent("follow_the_gap").speed == 1.5
-    for bad in ("bogus", "pure_pursuit:fast", "pure_pursuit:-1"):
+    for bad in ("bogus", "pure_pursuit:fast", "pure_pursuit:-1", "raceline:3"):
         with pytest.raises(ValueError):
             E.parse_opponent(bad)
     with pytest.raises(ValueError, match="driver kind"):
         E.Driver("teleport")
 
 
-def test_summarize_ranges():
-    n = 5
-    z = np.zeros(n)
-    rec = {"crashed": np.array([1, 0, 0, 0, 0.]), "wall": np.array([1, 0, 0, 0, 0.]), "car": z,
-               "opp_crashed": z, "timeout": np.array([0, 1, 1, 1, 1.]), "ahead": np.array([0, 1, 0, 0, 0.]),
-               "overtakes": np.array([0, 1, 0, 0, 0.]), "laps": np.array([0, 1, 1, 0, 0.]),
-               "lap_time": np.array([0, 30, 34, 0, 0.]), "best_lap_time": np.array([0, 30, 34, 0, 0.]),
-               "t_overtake": np.array([-1, 4.0, -1, -1, -1]), "distance": z + 10, "time": z + 40,
-               "steps": z + 800, "lat_sum": z + 80, "dsteer_sum": z + 4, "speed_sum": z + 1600}
-    m = E.summarize(rec, 28.0, 0.05)
-    assert m["episodes"] == 5 and m["overtake_success"] == pytest.approx(0.2)
-    assert m["collision_rate"] == pytest.approx(0.2) and m["wall_collision_rate"] == 0.2
-    assert m["time_to_overtake_s"] == 4.0 and m["lap_time_s"] == 32.0
-    assert m["lap_time_ratio"] == pytest.approx(32 / 28)
-    assert m["lateral_dev_m"] == pytest.approx(0.1)
-    assert m["steer_rate_rad_s"] == pytest.approx(4 / (800 * 0.05))
-    assert set(E.METRIC_KEYS) <= set(m)
+def test_reference_lap_matches_the_speed_profile_estimate():
+    """The raceline driver's flying lap on the default track, at the default 3 m/s cap, is the
+    raceline speed profile's lap time within 3%."""
+    ts, data = load_trackset(["default"])
+    td = data[0]
+    cap = Config().speed_max
+    env, envp = E.eval_env(ts, num_agents=1, max_time=E.solo_horizon(td, cap))
+    rec = E.make_episodes(env, envp, E.Driver("raceline", cap), None)(
+        None, jax.random.split(jax.random.PRNGKey(0), 2))
+    assert not rec["ego_crashed"].any() and (rec["lap2"] > 0).all()
+    est = td.lap_time_at_cap(cap)
+    np.testing.assert_allclose(rec["lap2"], est, rtol=0.03)
 
 
 def test_script_baselines_report(tmp_path, capsys):
     from jaxrace.cli import evaluate
 
     out = tmp_path / "ev"
-    rc = evaluate.main(["none", "--episodes", "6", "--max-time", "4", "--track", "default",
-                        "--out", str(out), "--replay-frames", "6"])
+    rc = evaluate.main(["none", "--episodes", "4", "--solo-episodes", "0", "--max-time", "3",
+                        "--track", "default", "--out", str(out), "--replay-frames", "6"])
     assert rc == 0
-    lines = capsys.readouterr().out.strip().splitlines()
-    last = json.loads(lines[-1])
-    for k in ("overtake_success", "collision_rate", "time_to_overtake_s", "lap_time_s",
-              "lap_time_ratio", "episodes", "per_track"):
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("overtake_success", "collision_rate", "episodes", "solo_lap_time_s",
+              "solo_lap_ratio", "race_lap_time_s", "time_lost_to_traffic_s",
+              "opponent_solo_crash_rate", "time_to_overtake_s", "action_std", "per_track",
+              "nonfinite_actions_flag", "stochastic", "max_time_s"):
         assert k in last
-    assert last["episodes"] == 6 and len(last["per_track"]) == 2
+    assert last["episodes"] == 4 and len(last["per_track"]) == 2
+    assert last["max_time_s"] == 3.0 and last["stochastic"] is False
+    assert last["nonfinite_actions_flag"] is False
     doc = json.loads((out / "report.json").read_text())
     assert {r["label"] for r in doc["rows"]} == {"pure_pursuit:2.5", "follow_the_gap:2"}
     for r in doc["rows"]:
         for k in ("overtake_success", "collision_rate", "wall_collision_rate",
-                  "car_collision_rate", "lap_rate", "timeout_rate"):
+                  "car_collision_rate", "opponent_solo_crash_rate", "timeout_rate"):
             assert 0.0 <= r[k] <= 1.0
-        assert r["lap_time_ref_s"] > 0 and r["lateral_dev_m"] >= 0
         assert r["steer_rate_rad_s"] >= 0 and 0 < r["mean_speed_m_s"] <= 3.0
-        # a 4 s episode cannot complete a lap of the default track
-        assert r["laps"] == 0 and r["lap_time_s"] is None
+        assert r["laps"] == 0 and r["race_lap_time_s"] is None  # no lap in 3 s
     pp = next(r for r in doc["rows"] if r["label"].startswith("pure"))
     assert pp["lateral_dev_m"] < 0.1  # pure pursuit tracks the raceline closely
     md = (out / "report.md").read_text()
-    assert "| driver |" in md and "trajectory_" in md
+    assert "| driver |" in md and "trajectory_" in md and "deterministic" in md
     pics = doc["pictures"][0]
     for f in [pics["trajectory"], pics["bars"], *pics["replay"]]:
         p = out / f
         assert p.is_file() and p.stat().st_size > 1000
 
 
-def test_make_episodes_needs_policy(tmp_path):
-    from jaxrace.tracks.registry import load_trackset
-
+def test_make_episodes_needs_policy():
     ts, _ = load_trackset(["default"])
     env, envp = E.eval_env(ts, max_time=1.0)
     with pytest.raises(ValueError, match="policy"):
@@ -87,3 +84,47 @@ def test_make_episodes_needs_policy(tmp_path):
         run(None, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="start_gap"):
         E.eval_env(ts, start_gap=(5.0, 1.0))
+
+
+@pytest.fixture(scope="module")
+def ring_policy(ring_yaml):
+    """An untrained policy of a small Config on the ring track (no training)."""
+    import jax.numpy as jnp
+
+    from jaxrace.observation import layout as OL
+    from jaxrace.train.policy import CheckpointPolicy, RunningStats, make_act, make_network
+
+    cfg = Config.preset("test").replace(track=(str(ring_yaml),), max_time=2.0)
+    params = make_network(cfg).init(jax.random.PRNGKey(1), jnp.zeros((1, OL.OBS_SIZE)))
+    return CheckpointPolicy(params, RunningStats.create(), cfg, make_act(cfg))
+
+
+def test_evaluate_policy_rows_and_horizon(ring_policy):
+    res = E.evaluate(ring_policy, episodes=3, solo_episodes=1, seed=1)
+    row = res["per_track"][0]
+    assert res["max_time_s"] == 2.0 and res["horizon"].startswith("policy training")
+    assert row["reference_lap_time_s"] == pytest.approx(2 * np.pi * 6.0 / 3.0, rel=0.03)
+    assert len(res["action_std"]) == 2 and res["stochastic"] is False
+    assert res["episodes"] == 3 and res["nonfinite_actions_flag"] is False
+    assert 0 <= res["overtake_success"] <= 1 and "solo_collision_rate" in row
+    ts, _ = load_trackset([ring_policy.config.track[0]])
+    assert float(E.eval_env(ts, ring_policy.config)[1].max_time) == 2.0  # the training horizon
+    assert float(E.eval_env(ts, ring_policy.config, max_time=0.5)[1].max_time) == 0.5
+
+
+def test_closed_loop_true_arm_matches_the_env(ring_policy, ring_yaml):
+    """Through the car's ObservationBuilder with the true opponent state the episodes are the
+    env's own (same crashes, laps and distance as make_episodes)."""
+    ts, _ = load_trackset([str(ring_yaml)])
+    env, envp = E.eval_env(ts, ring_policy.config, scan_mode="full", max_time=1.0)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    opp = E.Driver("pure_pursuit", 1.0)
+    rec_env = E.make_episodes(env, envp, E.Driver("policy"), opp, ring_policy)(
+        ring_policy.pparams, keys)
+    rec_cl, tr = E.run_closed_loop(env, envp, opp, ring_policy, keys, "true")
+    for k in ("ego_crashed", "opp_crashed", "steps"):
+        np.testing.assert_array_equal(rec_cl[k], rec_env[k])
+    np.testing.assert_allclose(rec_cl["distance"], rec_env["distance"], atol=1e-3)
+    assert tr["pose"].shape[1:] == (2, 3) and tr["est_ok"].shape[0] == tr["pose"].shape[0]
+    with pytest.raises(ValueError, match="opponent_state"):
+        E.run_closed_loop(env, envp, opp, ring_policy, keys, "guessed")

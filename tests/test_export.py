@@ -21,9 +21,9 @@ from jaxrace.train.export import (
     flax_params_from_policy,
     jax_reference_policy,
     save_policy,
-    trainer_norm_eps,
 )
 from jaxrace.train.networks import ActorCritic
+from jaxrace.train.policy import NORM_EPS
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {"steer_max": 0.34, "speed_min": 0.0, "speed_max": 3.0}
@@ -81,7 +81,7 @@ def test_round_trip(exported):
     np.testing.assert_array_equal(pol.log_std, p["log_std"])
     m = pol.meta
     assert m["format_version"] == FORMAT_VERSION and m["obs_layout"] == OL.layout_dict()
-    assert m["obs_norm"]["eps"] == trainer_norm_eps() and m["obs_norm"]["clip"] == cfg.obs_clip
+    assert m["obs_norm"]["eps"] == NORM_EPS and m["obs_norm"]["clip"] == cfg.obs_clip
     assert m["obs_norm"]["enabled"] and m["obs_norm"]["count"] == 123.0
     assert (pol.steer_max, pol.speed_min, pol.speed_max) == (0.34, 0.0, 3.0)
     assert pol.activation == "relu" and pol.action_dist == "gaussian"
@@ -168,7 +168,7 @@ def test_checkpoint_adapter_and_script(tmp_path, ring_yaml):
     from flax import struct
 
     from jaxrace.train.checkpoint import save_checkpoint
-    from jaxrace.train.ppo import RunningStats
+    from jaxrace.train.policy import RunningStats
 
     @struct.dataclass
     class MiniState:  # the fields of TrainState the export reads (load_raw needs no target)

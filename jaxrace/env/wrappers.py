@@ -1,13 +1,12 @@
-"""Batched env for the trainer (fixed num_envs, one vmap) and in-jit episode statistics."""
+"""Batched env for the trainer (fixed num_envs, one vmap)."""
 
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 
 from jaxrace.env.core import EnvParams, RaceEnv
 
-__all__ = ["VecEnv", "episode_stats"]
+__all__ = ["VecEnv"]
 
 
 class VecEnv:
@@ -40,34 +39,3 @@ class VecEnv:
                 f"actions must have shape {(self.num_envs, self.num_agents, 2)}, got {actions.shape}"
             )
         return self._step(jax.random.split(key, self.num_envs), state, actions, params)
-
-
-def episode_stats(info: dict, done: jax.Array) -> dict:
-    """Means over the episodes that ended in this (batched) step, with their count.
-
-    info/done as returned by VecEnv.step (leading axes (..., N) and per-car (..., N, A)).
-    Computed without leaving jit; `count` is 0 when no episode ended (means are then 0).
-    """
-    d = done.astype(jnp.float32)
-    n = d.sum()
-    denom = jnp.maximum(n, 1.0)
-
-    def mean_env(x):  # per-env quantity
-        return (x * d).sum() / denom
-
-    def mean_car(x):  # per-car quantity, averaged over cars
-        return (x.mean(-1) * d).sum() / denom
-
-    crashed = info["terminated"].astype(jnp.float32)
-    return {
-        "count": n,
-        "return": mean_car(info["episode_return"]),
-        "length": mean_env(info["episode_length"].astype(jnp.float32)),
-        "laps": mean_car(info["laps"].astype(jnp.float32)),
-        "lap_time": mean_car(info["lap_time"]),
-        "overtakes": mean_car(info["overtakes"].astype(jnp.float32)),
-        "collisions": mean_env(crashed.max(-1)),
-        "wall_collisions": mean_env(info["wall_collision"].astype(jnp.float32).max(-1)),
-        "car_collisions": mean_env(info["car_collision"].astype(jnp.float32).max(-1)),
-        "timeouts": mean_env(info["timeout"].astype(jnp.float32).max(-1)),
-    }

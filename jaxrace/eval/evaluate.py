@@ -1,29 +1,36 @@
-"""Batched evaluation of an ego driver (car 0) against an opponent (car 1), and its metrics.
+"""The one evaluation: an ego driver (car 0) against an opponent (car 1), with measured references.
 
-One episode per env, thousands of envs vmapped in one jitted program (`make_episodes`); the
-per-episode record is reduced on the host by `summarize`. The closed loop with an estimated
-opponent state (`run_estimated`) steps a small batch host-side, one control step per call,
-rebuilding the ego's observation from `jaxrace.perception.sim.OpponentEstimator`.
+Used by `jaxrace-train --eval`, `jaxrace-evaluate`, sweeps and the closed loop with an
+estimated opponent. Metric names and definitions: the table in `jaxrace.eval.metrics`.
 
-Drivers (`Driver`): "policy" (deterministic mean action of a trained policy), "pure_pursuit"
-(raceline pure pursuit at `speed` m/s) and "follow_the_gap" (LiDAR gap follower, `speed` m/s
-maximum). The opponent spec "self" means the ego's own driver drives car 1 too.
+Per track (`evaluate_track`), in the same run and from the same standing starts (same keys):
+- race episodes, the ego against the opponent starting `start_gap` m ahead (one vmapped,
+  jitted program, `make_episodes`);
+- the ego alone (a one-car env of the same settings): its flying (second) and first laps;
+- the reference: the raceline driver alone (pure pursuit of the raceline at the raceline's
+  speed profile clipped to the ego's speed cap), its flying lap.
 
-    tracks, data = load_trackset(["default"])
-    env, envp = eval_env(tracks)
-    run = make_episodes(env, envp, Driver("pure_pursuit", 2.5), parse_opponent("pure_pursuit:1.5"))
-    rec = run(None, jax.random.split(jax.random.PRNGKey(0), 1000))
-    row = summarize(rec, data[0].lap_time_at_cap(3.0), control_dt(env, envp))
+Drivers (`Driver`): "policy" (deterministic mean action of a trained policy by default,
+sampled with stochastic=True), "pure_pursuit" (raceline pure pursuit at `speed` m/s),
+"follow_the_gap" (LiDAR gap follower, `speed` m/s maximum), "raceline" (the reference,
+`speed` = the speed cap). Opponent spec "self": the ego's own driver drives car 1 too.
 
-Units: m, s, rad throughout; rates are fractions of episodes in [0, 1].
+The closed loop (`run_closed_loop`) steps a small batch host-side and builds the ego's
+observation with the car's own `jaxrace.car.ObservationBuilder`, from the true opponent state
+or from the `OpponentEstimator`'s, so the two arms differ only in the estimate.
+
+    pol = load_policy("runs/x")
+    result = evaluate(pol, ["default"], episodes=200, opponent="pure_pursuit:1.5")
+
+Horizon: the policy's training episode length (Config.max_time) unless max_time is given.
+Units: m, s, rad; rates are fractions of episodes in [0, 1].
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
-from pathlib import Path
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -31,36 +38,36 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace.env import drivers
-from jaxrace.env.core import EnvConfig, EnvParams, RaceEnv
-from jaxrace.observation import layout as OL
+from jaxrace.env.core import EnvParams, RaceEnv
+from jaxrace.eval import metrics as M
 from jaxrace.sim import dynamics
+from jaxrace.train.config import Config
+from jaxrace.train.policy import CheckpointPolicy, env_config, env_param_kwargs
 
 __all__ = [
-    "METRIC_KEYS",
+    "DRIVER_KINDS",
     "Driver",
-    "Policy",
     "control_dt",
     "eval_env",
-    "load_policy",
+    "evaluate",
+    "evaluate_params",
+    "evaluate_track",
     "make_episodes",
     "make_trace",
     "parse_opponent",
-    "run_estimated",
-    "summarize",
+    "pool_rows",
+    "run_closed_loop",
+    "solo_horizon",
 ]
 
-DRIVER_KINDS = ("policy", "pure_pursuit", "follow_the_gap")
-METRIC_KEYS = ("episodes", "overtake_success", "overtake_rate", "collision_rate",
-               "wall_collision_rate", "car_collision_rate", "opp_crash_rate", "timeout_rate",
-               "time_to_overtake_s", "laps", "lap_rate", "lap_time_s", "best_lap_time_s",
-               "lap_time_ref_s", "lap_time_ratio", "lateral_dev_m", "steer_rate_rad_s",
-               "mean_speed_m_s")
+DRIVER_KINDS = ("policy", "pure_pursuit", "follow_the_gap", "raceline")
+REFERENCE_LOOKAHEAD = 0.6  # m, the raceline driver's pure-pursuit lookahead
 
 
 @dataclasses.dataclass(frozen=True)
 class Driver:
     """Who drives a car. kind: one of DRIVER_KINDS; speed: m/s (pure-pursuit target,
-    follow-the-gap maximum); lookahead: m (pure pursuit)."""
+    follow-the-gap maximum, raceline speed cap); lookahead: m (pure pursuit)."""
 
     kind: str
     speed: float = 1.5
@@ -95,73 +102,27 @@ def parse_opponent(spec: str) -> Driver | None:
     return Driver(kind, speed)
 
 
-@dataclasses.dataclass
-class Policy:
-    """A trained policy: `act(pparams, obs (..., 162)) -> actions (..., 2)` in [-1, 1]."""
-
-    act: Callable
-    pparams: Any
-    config: Any = None  # the checkpoint's jaxrace.config.Config
-    update: int | None = None
+# ------------------------------------------------------------------------------ env
 
 
-def load_policy(checkpoint, tracks) -> Policy:
-    """Load the deterministic policy of a checkpoint (its directory or the run directory)."""
-    from flax import serialization
-
-    from jaxrace.train import checkpoint as ck
-    from jaxrace.train.config import Config
-    from jaxrace.train.ppo import PPO, RunningStats
-
-    p = Path(checkpoint)
-    if not (p / ck.META_FILE).is_file() and (p / "checkpoint" / ck.META_FILE).is_file():
-        p = p / "checkpoint"
-    sd, meta = ck.load_raw(p)
-    cfg = Config.from_dict(meta["config"])
-    cfg = cfg.replace(num_devices=1)
-    ppo = PPO(cfg, tracks)
-    target = ppo.net.init(jax.random.PRNGKey(0), jnp.zeros((1, OL.OBS_SIZE), jnp.float32))
-    try:
-        params = serialization.from_state_dict(target, sd["params"])
-        norm = sd["obs_norm"]
-        stats = RunningStats(jnp.asarray(norm["mean"]), jnp.asarray(norm["var"]),
-                             jnp.asarray(norm["count"]))
-    except (KeyError, ValueError, TypeError) as e:
-        raise ck.CheckpointError(f"checkpoint {p} has no usable policy: {e}") from None
-    params = jax.tree.map(jnp.asarray, params)
-
-    def act(pp, obs):
-        return ppo.act_deterministic(pp[0], pp[1], obs)
-
-    return Policy(act, (params, stats), cfg, meta.get("update"))
-
-
-def eval_env(tracks, policy: Policy | None = None, scan_mode: str = "obs",
-             max_time: float | None = None, start_gap=(2.0, 8.0), sensor_noise: bool = False,
-             **overrides) -> tuple[RaceEnv, EnvParams]:
-    """(RaceEnv, EnvParams) for evaluation: car 1 starts start_gap m (uniform) ahead of car 0.
-
-    With a policy, substeps / LiDAR budget / speed_max / max_time follow its training config.
-    """
+def eval_env(tracks, config: Config | None = None, *, num_agents: int = 2,
+             scan_mode: str = "obs", max_time: float | None = None, start_gap=(2.0, 8.0),
+             sensor_noise: bool = False, **overrides) -> tuple[RaceEnv, EnvParams]:
+    """(RaceEnv, EnvParams) of the policy's training settings (`config`, default Config()):
+    sub-steps, LiDAR budget, speed cap and horizon (max_time, s, overrides it); car 1 starts
+    start_gap m (uniform) ahead of car 0, never swapped."""
+    cfg = config if config is not None else Config()
     g = tuple(float(x) for x in start_gap)
     if len(g) != 2 or not 0 < g[0] <= g[1]:
         raise ValueError(f"start_gap must be (min, max) m with 0 < min <= max, got {start_gap}")
-    kw: dict = {}
-    speed_max, mt = 3.0, 30.0
-    if policy is not None and policy.config is not None:
-        c = policy.config
-        # the policy's own LiDAR budget in both modes: "full" then differs only in casting all
-        # 1080 beams (the observed ones read the same ranges as in training)
-        kw = {"substeps": c.substeps, "lidar_iterations": c.lidar_iterations,
-              "lidar_refine_iterations": c.lidar_refine_iterations}
-        speed_max, mt = float(c.speed_max), float(c.max_time)
-    env = RaceEnv(EnvConfig(num_agents=2, scan_mode=scan_mode, sensor_noise=sensor_noise, **kw))
-    mt = float(max_time) if max_time is not None else mt
-    if not mt > 0:
+    mt = float(max_time) if max_time is not None else float(cfg.max_time)
+    if not (mt > 0 and math.isfinite(mt)):
         raise ValueError(f"max_time must be > 0 s, got {mt}")
-    envp = env.default_params(tracks, max_time=mt, speed_max=speed_max, start_gap=g,
-                              start_swap_prob=0.0, **overrides)
-    return env, envp
+    env = RaceEnv(env_config(cfg, num_agents=num_agents, scan_mode=scan_mode,
+                             sensor_noise=sensor_noise))
+    kw = dict(env_param_kwargs(cfg), max_time=mt, start_gap=g, start_swap_prob=0.0)
+    kw.update(overrides)
+    return env, env.default_params(tracks, **kw)
 
 
 def control_dt(env: RaceEnv, envp: EnvParams) -> float:
@@ -173,98 +134,98 @@ def _num_steps(env, envp) -> int:
     return math.ceil(float(envp.max_time) / control_dt(env, envp)) + 1
 
 
-def _action(driver: Driver, i: int, state, obs_i, envp, policy: Policy | None, pparams):
+def solo_horizon(track_data, speed_cap: float) -> float:
+    """s of a solo episode: room for two laps at 2.5x the raceline profile's lap time at the cap
+    (standing start included) plus 5 s."""
+    return 1.25 * 2.0 * track_data.lap_time_at_cap(speed_cap) + 5.0
+
+
+# ------------------------------------------------------------------------------ drivers
+
+
+def _raceline_action(state, envp: EnvParams, i: int, lookahead: float, cap):
+    """The reference driver for car i: pure pursuit at the raceline's speed at the lookahead
+    point, clipped to `cap` m/s."""
+    ts = envp.tracks
+    n = ts.num_points
+    ds = ts.length[state.track_id] / n
+    j = jnp.round((state.s + lookahead) / ds).astype(jnp.int32) % n
+    v = jnp.minimum(ts.line_v[state.track_id][j], cap)
+    return drivers.pure_pursuit(state, envp, lookahead, v)[i]
+
+
+def _action(driver: Driver, i: int, state, obs_i, envp, act, pparams, key):
     if driver.kind == "policy":
-        if policy is None:
-            raise ValueError("a 'policy' driver needs a loaded Policy")
-        return policy.act(pparams, obs_i)
+        if act is None:
+            raise ValueError("a 'policy' driver needs a loaded policy")
+        return act(pparams, obs_i, key)
     if driver.kind == "pure_pursuit":
         return drivers.pure_pursuit(state, envp, driver.lookahead, driver.speed)[i]
+    if driver.kind == "raceline":
+        return _raceline_action(state, envp, i, driver.lookahead, driver.speed)
     return drivers.follow_the_gap(obs_i, envp, speed_max=driver.speed,
                                   speed_min=min(0.5, driver.speed))
 
 
-def _actions(ego, opp, state, obs0, envp, policy, pparams):
+def _actions(ego, opp, state, obs0, envp, act, pparams, key, num_agents: int):
+    k0, k1 = (None, None) if key is None else tuple(jax.random.split(key))
+    a0 = _action(ego, 0, state, obs0, envp, act, pparams, k0)
+    if num_agents == 1:
+        return a0[None]
     opp = ego if opp is None else opp
-    a0 = _action(ego, 0, state, obs0, envp, policy, pparams)
-    a1 = _action(opp, 1, state, state.last_obs[1], envp, policy, pparams)
+    a1 = _action(opp, 1, state, state.last_obs[1], envp, act, pparams, k1)
     return jnp.stack([a0, a1])
 
 
-def _speed(state):
-    return state.cars.x[:, dynamics.IV]
+def _check_policy(ego, opp, policy):
+    uses = ego.kind == "policy" or (opp is not None and opp.kind == "policy") or (
+        opp is None and ego.kind == "policy")
+    if uses and policy is None:
+        raise ValueError("the 'policy' driver needs a policy (checkpoint)")
 
 
-def _init_rec():
-    f = jnp.float32
-    z = jnp.zeros((), f)
-    return {"done": jnp.zeros((), bool), "crashed": z, "wall": z, "car": z, "opp_crashed": z, "timeout": z,
-                "ahead": z, "overtakes": z, "laps": z, "lap_time": z, "best_lap_time": z, "t_overtake": -jnp.ones((), f),
-                "distance": z, "time": z, "steps": z, "lat_sum": z, "dsteer_sum": z, "speed_sum": z}
+def _margin(envp: EnvParams) -> float:
+    """One car length (m): the lead an overtake needs."""
+    return float(np.max(np.asarray(envp.vehicle.length)))
 
 
-def _update_rec(rec, st, st2, info, done):
-    """Fold one env step (st -> st2 with its info / done) into an episode record."""
-    f = jnp.float32
-    live = ~rec["done"]
-    end = live & done
-    upd = lambda old, new: jnp.where(end, jnp.asarray(new, f), old)
-    lt = info["lap_time"][0]
-    lap_done = info["new_lap"][0] & (lt > 0)
-    best = jnp.where(rec["best_lap_time"] > 0, jnp.minimum(rec["best_lap_time"], lt), lt)
-    first_ot = live & (info["overtakes"][0] > 0) & (rec["t_overtake"] < 0)
-    lf = live.astype(f)
-    return {
-        "done": rec["done"] | done,
-        "crashed": upd(rec["crashed"], info["terminated"][0]),
-        "wall": upd(rec["wall"], info["wall_collision"][0]),
-        "car": upd(rec["car"], info["car_collision"].any()),
-        "opp_crashed": upd(rec["opp_crashed"], info["terminated"][1]),
-        "timeout": upd(rec["timeout"], info["timeout"][0] & ~info["crashed"].any()),
-        "ahead": upd(rec["ahead"], st2.lead[0] & ~info["terminated"][0]),
-        "overtakes": upd(rec["overtakes"], info["overtakes"][0]),
-        "laps": upd(rec["laps"], info["laps"][0]),
-        "lap_time": jnp.where(live & (rec["lap_time"] == 0) & (lt > 0), lt, rec["lap_time"]),
-        "best_lap_time": jnp.where(live & lap_done, best, rec["best_lap_time"]),
-        "t_overtake": jnp.where(first_ot, info["time"], rec["t_overtake"]),
-        "distance": upd(rec["distance"], st2.race_pos[0] - st2.start_pos[0]),
-        "time": upd(rec["time"], info["time"]),
-        "steps": rec["steps"] + lf,
-        "lat_sum": rec["lat_sum"] + lf * jnp.abs(info["lat"][0]),
-        "dsteer_sum": rec["dsteer_sum"] + lf * jnp.abs(st2.prev_action[0, 0] - st.prev_action[0, 0]),
-        "speed_sum": rec["speed_sum"] + lf * _speed(st2)[0],
-    }
+# ------------------------------------------------------------------------------ episodes
 
 
 def _trace_step(st2, info, live):
-    out = {"pose": info["pose"], "speed": _speed(st2), "crashed": info["crashed"],
-               "overtakes": info["overtakes"][0], "live": live, "time": info["time"]}
+    out = {"pose": info["pose"], "speed": st2.cars.x[:, dynamics.IV], "crashed": info["crashed"],
+           "overtakes": info["overtakes"][0], "live": live, "time": info["time"]}
     if "scan" in info:
         out["scan"] = info["scan"][0]
     return out
 
 
 def _episode_fn(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None,
-                policy: Policy | None, trace: bool):
+                policy: CheckpointPolicy | None, trace: bool, stochastic: bool):
     steps = _num_steps(env, envp)
+    a_n = env.num_agents
+    act = policy.act if policy is not None else None
+    margin = _margin(envp)
 
     def one(pparams, key):
         _, st = env.reset(key, envp)
 
         def body(c, k):
             st, rec = c
-            act = _actions(ego, opp, st, st.last_obs[0], envp, policy, pparams)
-            _, st2, _, done, info = env.step(k, st, act, envp)
+            k_env, k_act = jax.random.split(k)
+            a = _actions(ego, opp, st, st.last_obs[0], envp, act, pparams,
+                         k_act if stochastic else None, a_n)
+            _, st2, _, done, info = env.step(k_env, st, a, envp)
             live = ~rec["done"]
-            rec2 = _update_rec(rec, st, st2, info, done)
+            rec2 = M.fold_step(rec, M.step_view(st, st2, info, a), done, margin)
             return (st2, rec2), (_trace_step(st2, info, live) if trace else None)
 
-        (_, rec), ys = jax.lax.scan(body, (st, _init_rec()), jax.random.split(key, steps))
-        rec.pop("done")
+        (_, rec), ys = jax.lax.scan(body, (st, M.init_record(st.race_pos)),
+                                    jax.random.split(key, steps))
         if trace:
-            first = {"pose": st.cars.pose, "speed": _speed(st), "crashed": jnp.zeros((2,), bool),
-                         "overtakes": jnp.zeros((), jnp.int32), "live": jnp.ones((), bool),
-                         "time": jnp.zeros((), jnp.float32)}
+            first = {"pose": st.cars.pose, "speed": st.cars.x[:, dynamics.IV],
+                     "crashed": jnp.zeros((a_n,), bool), "overtakes": jnp.zeros((), jnp.int32),
+                     "live": jnp.ones((), bool), "time": jnp.zeros((), jnp.float32)}
             if "scan" in ys:
                 first["scan"] = ys["scan"][0]
             ys = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, ys)
@@ -275,15 +236,15 @@ def _episode_fn(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None,
 
 
 def make_episodes(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None,
-                  policy: Policy | None = None) -> Callable:
+                  policy: CheckpointPolicy | None = None, stochastic: bool = False) -> Callable:
     """Jitted `run(pparams, keys (E, 2)) -> rec`: one episode per key, all vmapped.
 
-    rec: dict of (E,) numpy arrays (see `summarize`). pparams: policy.pparams or None.
+    rec: dict of (E,) numpy arrays (`jaxrace.eval.metrics` records). pparams: policy.pparams
+    or None. With a one-car env the opponent is ignored.
     """
-    if (ego.kind == "policy" or (opp is not None and opp.kind == "policy")) and policy is None:
-        raise ValueError("the 'policy' driver needs a policy (checkpoint)")
-    one = _episode_fn(env, envp, ego, opp, policy, trace=False)
-    fn = jax.jit(jax.vmap(one, (None, 0)))
+    _check_policy(ego, opp, policy)
+    fn = jax.jit(jax.vmap(_episode_fn(env, envp, ego, opp, policy, False, stochastic),
+                          (None, 0)))
     compiled = {}
 
     def compile(pparams, keys):
@@ -304,103 +265,113 @@ def make_episodes(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None
 
 
 def make_trace(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None,
-               policy: Policy | None = None) -> Callable:
+               policy: CheckpointPolicy | None = None, stochastic: bool = False) -> Callable:
     """Jitted `trace(pparams, key) -> (rec, trace)` of one episode, step by step.
 
-    trace (numpy): pose (T, 2, 3), speed (T, 2) m/s, crashed (T, 2), overtakes (T,), live (T,)
+    trace (numpy): pose (T, A, 3), speed (T, A) m/s, crashed (T, A), overtakes (T,), live (T,)
     (False after the episode ended), time (T,) s, and scan (T, 1080) m of car 0 when the env is
     in full scan mode. Row 0 is the start.
     """
-    fn = jax.jit(_episode_fn(env, envp, ego, opp, policy, trace=True))
+    _check_policy(ego, opp, policy)
+    fn = jax.jit(_episode_fn(env, envp, ego, opp, policy, True, stochastic))
     return lambda pparams, key: jax.tree.map(np.asarray, fn(pparams, key))
 
 
-def run_estimated(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None,
-                  policy: Policy, keys, seed: int = 0, trace_first: bool = True):
-    """Closed loop with the ego's opponent state from the OpponentEstimator (host-side).
+# ------------------------------------------------------------------------------ closed loop
 
-    env must be in full scan mode. The E episodes (keys (E, 2)) step together, one jitted batch
-    step per control step; each env has its own estimator. Returns (rec like make_episodes',
-    trace of episode 0 with est_pose (T, 3) and est_ok (T,) added, or None).
+
+def run_closed_loop(env: RaceEnv, envp: EnvParams, opp: Driver | None, policy: CheckpointPolicy,
+                    keys, opponent_state: str = "estimated", seed: int = 0,
+                    stochastic: bool = False, trace_first: bool = True):
+    """Closed loop with the ego's observation built host-side by `jaxrace.car.ObservationBuilder`
+    (the car's code) from the true opponent state ("true") or the OpponentEstimator's
+    ("estimated"); every other input (scan, odometry, previous command) is the env's.
+
+    env must be in full scan mode. The E episodes (keys (E, 2), same keys: same episodes in
+    both arms up to the first estimate) step together, one jitted batch step per control step.
+    Returns (rec like make_episodes', trace of episode 0 with est_pose (T, 3) and est_ok (T,), or
+    None).
     """
-    from jaxrace.observation.builder import build_observation, project
-    from jaxrace.perception.sim import OpponentEstimator
+    from jaxrace.car import ObservationBuilder
+
+    try:
+        from jaxrace.perception.estimator import OpponentEstimator
+    except ImportError:  # before the perception split
+        from jaxrace.perception.sim import OpponentEstimator
 
     if env.config.scan_mode != "full":
-        raise ValueError("run_estimated needs EnvConfig(scan_mode='full')")
-    if ego.kind != "policy" or policy is None:
-        raise ValueError("run_estimated evaluates a policy ego (the baselines ignore the "
-                         "opponent's state)")
+        raise ValueError("run_closed_loop needs EnvConfig(scan_mode='full')")
+    if opponent_state not in ("true", "estimated"):
+        raise ValueError(f"opponent_state must be 'true' or 'estimated', got {opponent_state!r}")
+    if policy is None:
+        raise ValueError("run_closed_loop evaluates a policy ego")
+    ego = Driver("policy")
     keys = jnp.asarray(keys)
     n = keys.shape[0]
     steps = _num_steps(env, envp)
     step_keys = jax.vmap(lambda k: jax.random.split(k, steps))(keys)  # (E, T, 2)
+    margin = _margin(envp)
+    act = policy.act
 
-    reset = jax.jit(jax.vmap(env.reset, (0, None)))
+    @jax.jit
+    def reset(keys):
+        _, st = jax.vmap(env.reset, (0, None))(keys, envp)
+        return st, jax.vmap(M.init_record)(st.race_pos)
 
     @jax.jit
     def step(pparams, st, obs0, rec, k):
         def one(st, o0, rec, k):
-            act = _actions(ego, opp, st, o0, envp, policy, pparams)
-            _, st2, _, done, info = env.step(k, st, act, envp)
+            k_env, k_act = jax.random.split(k)
+            a = _actions(ego, opp, st, o0, envp, act, pparams, k_act if stochastic else None, 2)
+            _, st2, _, done, info = env.step(k_env, st, a, envp)
             live = ~rec["done"]
-            return st2, _update_rec(rec, st, st2, info, done), _trace_step(st2, info, live)
+            return (st2, M.fold_step(rec, M.step_view(st, st2, info, a), done, margin),
+                    _trace_step(st2, info, live), st2.cars.body_velocity)
         return jax.vmap(one)(st, obs0, rec, k)
 
-    _, st = reset(keys, envp)
-    rec = jax.vmap(lambda _: _init_rec())(jnp.arange(n))
+    st, rec = reset(keys)
     ts = envp.tracks
     tid = np.asarray(st.track_id)
-    line_all = np.asarray(ts.line_xy)
-    length_all = np.asarray(ts.length)
+    lines = np.asarray(ts.line_xy)
+    lengths = np.asarray(ts.length)
+    builders = [ObservationBuilder(lines[tid[i]], float(lengths[tid[i]])) for i in range(n)]
     ests = [OpponentEstimator(seed=seed + i) for i in range(n)]
     for e in ests:
         e.reset()
-    obs0 = np.asarray(st.last_obs[:, 0])
+    obs0 = np.asarray(st.last_obs[:, 0]).copy()  # the start: no scan yet, both arms the env's
     tr = None
     if trace_first:
-        p0 = np.asarray(st.cars.pose[0])
-        tr = {"pose": [p0], "speed": [np.zeros(2)], "crashed": [np.zeros(2, bool)],
-                  "overtakes": [0], "live": [True], "time": [0.0], "scan": [None],
-                  "est_pose": [np.full(3, np.nan)], "est_ok": [False]}
+        tr = {"pose": [np.asarray(st.cars.pose[0])], "speed": [np.zeros(2)],
+              "crashed": [np.zeros(2, bool)], "overtakes": [0], "live": [True], "time": [0.0],
+              "scan": [None], "est_pose": [np.full(3, np.nan)], "est_ok": [False]}
     for t in range(steps):
-        st, rec, ys = step(policy.pparams, st, jnp.asarray(obs0), rec, step_keys[:, t])
+        st, rec, ys, vel = step(policy.pparams, st, jnp.asarray(obs0), rec, step_keys[:, t])
         done_h = np.asarray(rec["done"])
         live_h = np.asarray(ys["live"])
         if not live_h.any():
             break
         scan = np.asarray(ys["scan"])
-        pose = np.asarray(ys["pose"])
-        x = np.asarray(st.cars.x)
-        vel = np.stack([x[:, 0, dynamics.IV] * np.cos(x[:, 0, dynamics.ISLIP]),
-                        x[:, 0, dynamics.IV] * np.sin(x[:, 0, dynamics.ISLIP]),
-                        x[:, 0, dynamics.IYAW_RATE]], -1)
-        s_all, lat_all = np.asarray(st.s), np.asarray(st.lat)
-        prev = np.asarray(st.prev_action)
+        pose = np.asarray(ys["pose"], np.float64)
+        vel = np.asarray(vel, np.float64)
+        prev = np.asarray(st.prev_action, np.float64)
         tnow = float(np.asarray(ys["time"])[0])
-        obs0 = np.asarray(st.last_obs[:, 0]).copy()
+        est0 = (np.full(3, np.nan), False)
         for i in range(n):
             if done_h[i]:
                 continue
-            pw, vb, ok = ests[i].update(tnow, scan[i], pose[i, 0], vel[i], opp_pose=pose[i, 1])
-            line, length = line_all[tid[i]], float(length_all[tid[i]])
-            if ok:
-                s_opp, _, _ = project(np, line, length, pw[None, :2])
-                s_opp = float(s_opp[0])
-                gap = (s_opp - s_all[i, 0] + length / 2) % length - length / 2
+            if opponent_state == "true":
+                o_pose, o_vel = pose[i, 1], vel[i, 1]
             else:
-                pw, vb, s_opp, gap = pose[i, 0], np.zeros(3), float(s_all[i, 0]), 0.0
-            obs0[i] = build_observation(
-                np, scan[i, ::OL.BEAM_STRIDE], pose[i, 0].astype(np.float64), vel[i],
-                np.asarray(pw, float), np.asarray(vb, float), 1.0 if ok else 0.0, line, length,
-                float(s_all[i, 0]), float(lat_all[i, 0]), s_opp, gap, prev[i, 0])
-            if i == 0 and tr is not None:
-                tr["est_pose"].append(np.asarray(pw, float) if ok else np.full(3, np.nan))
-                tr["est_ok"].append(bool(ok))
+                pw, vb, ok = ests[i].update(tnow, scan[i], pose[i, 0], vel[i, 0],
+                                            opp_pose=pose[i, 1])
+                o_pose, o_vel = (np.asarray(pw, float), np.asarray(vb, float)) if ok else (None,
+                                                                                          None)
+                if i == 0:
+                    est0 = (np.asarray(pw, float) if ok else np.full(3, np.nan), bool(ok))
+            obs0[i] = builders[i].build(scan[i], pose[i, 0], vel[i, 0], prev[i, 0], o_pose, o_vel)
         if tr is not None:
-            if done_h[0] and len(tr["est_pose"]) < len(tr["pose"]) + 1:
-                tr["est_pose"].append(np.full(3, np.nan))
-                tr["est_ok"].append(False)
+            tr["est_pose"].append(est0[0])
+            tr["est_ok"].append(est0[1])
             tr["pose"].append(pose[0])
             tr["speed"].append(np.asarray(ys["speed"])[0])
             tr["crashed"].append(np.asarray(ys["crashed"])[0])
@@ -408,56 +379,121 @@ def run_estimated(env: RaceEnv, envp: EnvParams, ego: Driver, opp: Driver | None
             tr["live"].append(bool(live_h[0]))
             tr["time"].append(tnow)
             tr["scan"].append(scan[0])
-    rec = {k: np.asarray(v) for k, v in rec.items() if k != "done"}
+    rec = {k: np.asarray(v) for k, v in rec.items()}
     if tr is not None:
-        tr["scan"][0] = tr["scan"][1] if len(tr["scan"]) > 1 else np.full(OL.NUM_BEAMS_FULL,
-                                                                          np.inf)
+        tr["scan"][0] = tr["scan"][1] if len(tr["scan"]) > 1 else np.full(1080, np.inf)
         tr = {k: np.asarray(v) for k, v in tr.items()}
     return rec, tr
 
 
-def _mean_or_none(x) -> float | None:
-    x = np.asarray(x, float)
-    return float(x.mean()) if x.size else None
+# ------------------------------------------------------------------------------ one call
 
 
-def summarize(rec: dict, ref_lap_time: float | None, ctrl_dt: float) -> dict:
-    """Metrics of per-episode records (host numpy); None where no episode qualifies.
+def evaluate_track(tracks, track_data, ego: Driver, opp: Driver | None,
+                   policy: CheckpointPolicy | None, keys, *, solo_keys=None,
+                   max_time: float | None = None, start_gap=(2.0, 8.0),
+                   stochastic: bool = False, reference_cache: dict | None = None,
+                   return_record: bool = False):
+    """One row: race metrics of `ego` vs `opp` on one track (a one-track TrackSet and its
+    TrackData), with the solo laps of `ego` and the raceline driver's reference lap on
+    `solo_keys` (None: no solo / reference). reference_cache: dict to reuse references by
+    (track, cap) within a run. return_record: (row, the race episodes' record)."""
+    cfg = policy.config if policy is not None else Config()
+    env, envp = eval_env(tracks, cfg, max_time=max_time, start_gap=start_gap)
+    pp = policy.pparams if policy is not None else None
+    rec = make_episodes(env, envp, ego, opp, policy, stochastic)(pp, keys)
+    row = M.summarize(rec, control_dt(env, envp))
+    row["max_time_s"] = float(envp.max_time)
+    if solo_keys is None:
+        row = M.with_references(row, None, None)
+        return (row, rec) if return_record else row
+    cap = float(envp.speed_max)
+    s_env, s_envp = eval_env(tracks, cfg, num_agents=1,
+                             max_time=solo_horizon(track_data, cap), start_gap=start_gap)
+    solo = M.summarize_solo(make_episodes(s_env, s_envp, ego, None, policy, stochastic)(
+        pp, solo_keys))
+    ck = (track_data.name, cap, int(np.asarray(solo_keys).shape[0]))
+    ref = None if reference_cache is None else reference_cache.get(ck)
+    if ref is None:
+        ref = M.summarize_solo(make_episodes(
+            s_env, s_envp, Driver("raceline", cap, REFERENCE_LOOKAHEAD), None)(None, solo_keys))
+        if reference_cache is not None:
+            reference_cache[ck] = ref
+    row = M.with_references(row, solo, ref)
+    return (row, rec) if return_record else row
 
-    overtake_success: car 0 overtook, is ahead at the end and did not crash. collision_rate:
-    car 0 crashed (wall or car); wall_ / car_collision_rate: car 0 hit a wall / any car-car
-    contact. time_to_overtake_s: mean time of the first overtake (episodes with one). laps: mean
-    completed laps; lap_time_s: mean first lap from the standing start (episodes with one);
-    lap_time_ratio = lap_time_s / ref_lap_time. lateral_dev_m: mean |lateral error| to the
-    raceline; steer_rate_rad_s: mean |change of the steering command| per second.
-    """
-    r = {k: np.asarray(v, float) for k, v in rec.items()}
-    n = int(r["crashed"].size)
-    if n == 0:
-        raise ValueError("no episodes to summarize")
-    steps = np.maximum(r["steps"].sum(), 1.0)
-    ot = r["t_overtake"] >= 0
-    lap = r["lap_time"] > 0
-    best = r["best_lap_time"] > 0
-    lt = _mean_or_none(r["lap_time"][lap])
-    out = {
-        "episodes": n,
-        "overtake_success": float(np.mean((r["overtakes"] > 0) & (r["ahead"] > 0))),
-        "overtake_rate": float(np.mean(ot)),
-        "collision_rate": float(np.mean(r["crashed"])),
-        "wall_collision_rate": float(np.mean(r["wall"])),
-        "car_collision_rate": float(np.mean(r["car"])),
-        "opp_crash_rate": float(np.mean(r["opp_crashed"])),
-        "timeout_rate": float(np.mean(r["timeout"])),
-        "time_to_overtake_s": _mean_or_none(r["t_overtake"][ot]),
-        "laps": float(np.mean(r["laps"])),
-        "lap_rate": float(np.mean(lap)),
-        "lap_time_s": lt,
-        "best_lap_time_s": _mean_or_none(r["best_lap_time"][best]),
-        "lap_time_ref_s": float(ref_lap_time) if ref_lap_time else None,
-        "lap_time_ratio": (lt / float(ref_lap_time)) if (lt and ref_lap_time) else None,
-        "lateral_dev_m": float(r["lat_sum"].sum() / steps),
-        "steer_rate_rad_s": float(r["dsteer_sum"].sum() / (steps * ctrl_dt)),
-        "mean_speed_m_s": float(r["speed_sum"].sum() / steps),
-    }
+
+def pool_rows(rows: Sequence[dict]) -> dict:
+    """Pooled metrics of per-track rows: episode-weighted means (over the rows that have the
+    value), summed counts; solo_lap_ratio is the mean of the per-track ratios (each against its
+    own reference). The row labels (track, opponent, label) are dropped."""
+    rows = [{k: v for k, v in r.items() if k not in ("track", "opponent", "label")}
+            for r in rows]
+    out: dict[str, Any] = {}
+    w = [float(r["episodes"]) for r in rows]
+    for k in rows[0]:
+        vals = [r.get(k) for r in rows]
+        if k == "episodes" or (k.startswith("nonfinite_actions_") and k != "nonfinite_actions_flag"):
+            out[k] = int(sum(v or 0 for v in vals))
+        elif any(isinstance(v, bool) for v in vals) and all(
+                v is None or isinstance(v, bool) for v in vals):
+            out[k] = any(bool(v) for v in vals)
+        elif all(v is None or isinstance(v, (int, float)) for v in vals):
+            num = [(wi, float(v)) for wi, v in zip(w, vals) if v is not None]
+            out[k] = sum(wi * v for wi, v in num) / sum(wi for wi, _ in num) if num else None
+    ratios = [r["solo_lap_ratio"] for r in rows if r.get("solo_lap_ratio") is not None]
+    out["solo_lap_ratio"] = float(np.mean(ratios)) if ratios else None
     return out
+
+
+def evaluate(policy: CheckpointPolicy | None, tracks: Sequence[str] | None = None, *,
+             ego: Driver | None = None, opponent: str = "pure_pursuit:1.5", episodes: int = 200,
+             solo_episodes: int | None = 32, max_time: float | None = None,
+             start_gap=(2.0, 8.0), seed: int = 0, stochastic: bool = False) -> dict:
+    """Evaluate `policy` (or the scripted `ego`) on each track against `opponent`.
+
+    tracks: names / map yamls (default: the policy's training tracks). solo_episodes: episodes
+    of the solo and reference laps (None or 0: skip them). Returns the pooled metrics (episode-
+    weighted over tracks) with `per_track` rows (each with its own reference), `action_std`,
+    `stochastic`, `max_time_s` and `horizon` (where it came from).
+    """
+    from jaxrace.tracks.registry import load_trackset
+
+    if ego is None:
+        if policy is None:
+            raise ValueError("give a policy or a scripted ego Driver")
+        ego = Driver("policy")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    tracks = list(tracks or (policy.config.track if policy is not None else ("default",)))
+    opp = parse_opponent(opponent)
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    solo_keys = keys[:min(solo_episodes, episodes)] if solo_episodes else None
+    rows, cache = [], {}
+    for name in tracks:
+        ts, data = load_trackset([name])
+        row = evaluate_track(ts, data[0], ego, opp, policy, keys, solo_keys=solo_keys,
+                             max_time=max_time, start_gap=start_gap, stochastic=stochastic,
+                             reference_cache=cache)
+        rows.append(dict(track=data[0].name, opponent=opponent, label=ego.label, **row))
+    out = pool_rows(rows)
+    out.update(opponent=opponent, label=ego.label, stochastic=bool(stochastic),
+               horizon="set" if max_time is not None else (
+                   "policy training (Config.max_time)" if policy is not None else "default"),
+               action_std=policy.action_std if policy is not None else None,
+               per_track=rows)
+    return out
+
+
+def evaluate_params(config: Config, params, obs_norm, *, episodes: int = 200,
+                    opponent: str = "pure_pursuit:1.5", max_time: float | None = None,
+                    seed: int = 0, **kw) -> dict:
+    """`evaluate` for a policy held in memory (the trainer's params and normaliser), on the
+    Config's tracks; what `jaxrace-train --eval` calls. kw: more `evaluate` options."""
+    from jaxrace.train.policy import make_act
+
+    pol = CheckpointPolicy(params=jax.tree.map(jnp.asarray, params),
+                           obs_norm=jax.tree.map(jnp.asarray, obs_norm),
+                           config=config.replace(num_devices=1), act=make_act(config))
+    return evaluate(pol, list(config.track), episodes=episodes, opponent=opponent,
+                    max_time=max_time, seed=seed, **kw)

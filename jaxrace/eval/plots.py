@@ -10,7 +10,7 @@
   (jaxrace.sweep.write_results' results.json), mean +- std over seeds.
 - `plot_metric_bars(rows, png)`: evaluation rates per driver.
 
-`trace` is what `jaxrace.evaluation.make_trace` / `run_estimated` return.
+`trace` is what `jaxrace.eval.evaluate.make_trace` / `run_closed_loop` return.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def _live_len(trace) -> int:
 def _check_trace(trace):
     for k in ("pose", "speed", "live"):
         if k not in trace:
-            raise ValueError(f"trace lacks {k!r} (use jaxrace.evaluation.make_trace)")
+            raise ValueError(f"trace lacks {k!r} (use jaxrace.eval.evaluate.make_trace)")
     if np.asarray(trace["pose"]).ndim != 3:
         raise ValueError("trace['pose'] must be (T, cars, 3)")
 
@@ -323,7 +323,9 @@ def plot_sweep_comparison(results_json, out_png, keys=("return", "ahead", "colli
 
 def plot_metric_bars(rows: list[dict], out_png, keys=("overtake_success", "collision_rate",
                                                       "wall_collision_rate",
-                                                      "car_collision_rate", "lap_rate")) -> Path:
+                                                      "car_collision_rate",
+                                                      "opponent_solo_crash_rate",
+                                                      "timeout_rate")) -> Path:
     """Grouped bars of evaluation rates, one group per metric, one bar per row (driver)."""
     if not rows:
         raise ValueError("no rows to plot")

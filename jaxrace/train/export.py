@@ -52,18 +52,10 @@ __all__ = [
     "flax_params_from_policy",
     "jax_reference_policy",
     "save_policy",
-    "trainer_norm_eps",
 ]
 
 _CONFIG_KEYS = ("hidden", "activation", "action_dist", "norm_obs", "obs_clip")
 _ENV_KEYS = ("steer_max", "speed_min", "speed_max")
-
-
-def trainer_norm_eps() -> float:
-    """The eps of the trainer's observation normaliser (jaxrace.ppo; imports JAX)."""
-    from jaxrace.train import ppo
-
-    return float(getattr(ppo, "NORM_EPS", getattr(ppo, "_NORM_EPS", None)))
 
 
 def _jsonable(x):
@@ -97,7 +89,7 @@ def export_arrays(
     ActorCritic`; only the actor and log_std are kept. obs_mean / obs_var: (162,) normaliser
     statistics. config_dict: needs hidden, activation, action_dist, norm_obs, obs_clip (the
     trainer's Config.to_dict()). env_dict: needs steer_max (rad), speed_min, speed_max (m/s).
-    norm_eps: default the trainer's. raceline_xy (N, 2) m and raceline_length m: the env's
+    norm_eps: default the trainer's (`jaxrace.train.policy.NORM_EPS`). raceline_xy (N, 2) m and raceline_length m: the env's
     resampled line (stored for the car's observation builder).
     """
     p = params.get("params", params) if isinstance(params, Mapping) else None
@@ -143,7 +135,9 @@ def export_arrays(
         # the env computes in float32: store the float32 length (exactly representable)
         raceline = {"track": track, "length": float(np.float32(raceline_length)),
                     "length_f64": float(raceline_length), "num_points": int(xy.shape[0])}
-    eps = trainer_norm_eps() if norm_eps is None else float(norm_eps)
+    if norm_eps is None:
+        from jaxrace.train.policy import NORM_EPS as norm_eps
+    eps = float(norm_eps)
     meta = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -189,47 +183,33 @@ def save_policy(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Pa
 
 
 def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = None) -> dict:
-    """export_arrays' keyword inputs from a `jaxrace.checkpoint` directory, or a run directory
-    holding one as ``checkpoint/`` (imports JAX).
+    """export_arrays' keyword inputs from a `jaxrace.train.checkpoint` directory, or a run
+    directory holding one as ``checkpoint/`` (imports JAX).
 
-    Reads ``params``, ``obs_norm`` {mean, var, count} and meta ``config``; the env parameters
-    are built as `jaxrace.ppo.PPO` builds them (EnvParams defaults, speed_max from the Config);
-    the raceline is the env's resampled line of `track` (default: the Config's first track).
+    The policy comes from `jaxrace.train.policy.load_policy` (weights checked against the
+    Config), the action scaling from `policy.action_limits`; the raceline is the env's resampled
+    line of `track` (default: the Config's first track).
     """
-    from jaxrace.env.core import EnvConfig, RaceEnv
-    from jaxrace.tracks.registry import load_trackset
-    from jaxrace.train.checkpoint import load_raw
-    from jaxrace.train.config import Config
+    import jax
 
-    checkpoint = Path(checkpoint)
-    if not (checkpoint / "meta.json").is_file() and (checkpoint / "checkpoint").is_dir():
-        checkpoint = checkpoint / "checkpoint"  # a run directory of scripts/train.py
-    sd, meta = load_raw(checkpoint)
-    cfg = Config.from_dict(meta["config"])
-    try:
-        params = sd["params"]
-        norm = sd["obs_norm"]
-        mean, var, count = norm["mean"], norm["var"], norm["count"]
-    except KeyError as e:
-        raise ValueError(f"checkpoint {checkpoint} lacks {e.args[0]!r} (params / obs_norm "
-                         "mean, var, count)") from None
+    from jaxrace.tracks.registry import load_trackset
+    from jaxrace.train.policy import action_limits, load_policy
+
+    pol = load_policy(checkpoint)
+    cfg = pol.config
     track = track or cfg.track[0]
-    ts, data = load_trackset([track])
-    env = RaceEnv(EnvConfig(num_agents=cfg.num_agents, substeps=cfg.substeps,
-                            lidar_iterations=cfg.lidar_iterations,
-                            lidar_refine_iterations=cfg.lidar_refine_iterations))
-    ep = env.default_params(ts, max_time=float(cfg.max_time), speed_max=float(cfg.speed_max))
-    env_dict = {"steer_max": float(ep.steer_max), "speed_min": float(ep.speed_min),
-                "speed_max": float(ep.speed_max), "dt": float(ep.dt), "substeps": cfg.substeps,
-                "control_period": float(ep.dt) * cfg.substeps, "num_agents": cfg.num_agents,
-                "lidar_iterations": cfg.lidar_iterations,
-                "lidar_refine_iterations": cfg.lidar_refine_iterations}
-    return dict(params=params, obs_mean=mean, obs_var=var, obs_count=count,
+    ts, _ = load_trackset([track])
+    env_dict = dict(action_limits(cfg), num_agents=cfg.num_agents,
+                    lidar_iterations=cfg.lidar_iterations,
+                    lidar_refine_iterations=cfg.lidar_refine_iterations)
+    norm = pol.obs_norm
+    return dict(params=jax.tree.map(np.asarray, pol.params), obs_mean=np.asarray(norm.mean),
+                obs_var=np.asarray(norm.var), obs_count=np.asarray(norm.count),
                 config_dict=cfg.to_dict(), env_dict=env_dict,
                 raceline_xy=np.asarray(ts.line_xy[0]), raceline_length=float(ts.length[0]),
                 track=str(track),
-                source={"checkpoint": os.path.abspath(os.fspath(checkpoint)),
-                        "update": meta.get("update"), "created": meta.get("created")})
+                source={"checkpoint": os.path.abspath(os.fspath(pol.path)),
+                        "update": pol.update, "created": pol.created})
 
 
 def export_checkpoint(checkpoint, out, track: str | None = None) -> Path:
@@ -243,26 +223,21 @@ def export_checkpoint(checkpoint, out, track: str | None = None) -> Path:
 def jax_reference_policy(params, obs_mean, obs_var, config_dict: Mapping[str, Any]):
     """The trainer's deterministic action as a jitted JAX function obs (..., 162) -> (..., 2).
 
-    Runs `jaxrace.ppo.PPO.act_deterministic` itself (normaliser, ActorCritic, make_dist(...)
-    .mode()) on a PPO shell holding only the Config and the network, so parity tests compare
-    against the trainer's code, not a copy of it.
+    Runs `jaxrace.train.policy.make_act` (the normaliser, ActorCritic and the distribution's
+    mode the trainer acts with), so parity tests compare against the trainer's code.
     """
     import jax
     import jax.numpy as jnp
 
     from jaxrace.train.config import Config
-    from jaxrace.train.networks import ActorCritic
-    from jaxrace.train.ppo import PPO, RunningStats
+    from jaxrace.train.policy import RunningStats, make_act
 
     cfg = Config.from_dict(dict(config_dict))
-    shell = object.__new__(PPO)
-    shell.cfg = cfg
-    shell.net = ActorCritic(action_dim=2, hidden=tuple(cfg.hidden), activation=cfg.activation,
-                            init_log_std=float(cfg.init_log_std))
     stats = RunningStats(jnp.asarray(obs_mean, jnp.float32), jnp.asarray(obs_var, jnp.float32),
                          jnp.asarray(1.0, jnp.float32))
     params = jax.tree.map(jnp.asarray, params)
-    return jax.jit(lambda obs: shell.act_deterministic(params, stats, obs))
+    act = make_act(cfg)
+    return jax.jit(lambda obs: act((params, stats), obs))
 
 
 def flax_params_from_policy(policy: Policy) -> dict:

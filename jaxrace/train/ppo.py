@@ -53,7 +53,6 @@ no host ever holds the global env batch. Every process must run the same program
 
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import jax
@@ -65,55 +64,33 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from jaxrace.env import drivers
-from jaxrace.env.core import EnvConfig, EnvParams, RaceEnv
+from jaxrace.env.core import EnvParams, RaceEnv
 from jaxrace.env.wrappers import VecEnv
 from jaxrace.observation import layout as OL
 from jaxrace.train.config import Config, HyperParams
-from jaxrace.train.networks import ActorCritic, make_dist
+from jaxrace.train.networks import make_dist
+from jaxrace.train.policy import (
+    RunningStats,
+    distribution,
+    env_config,
+    env_param_kwargs,
+    make_network,
+)
 
 __all__ = [
     "AXIS",
     "PPO",
     "OpponentState",
-    "RunningStats",
     "TrainState",
     "Transition",
     "compute_gae",
-    "make_evaluate",
     "make_train",
 ]
 
 AXIS = "data"
-NORM_EPS = 1e-4  # added to the running variance before the square root
-_NORM_EPS = NORM_EPS
 
 
 # ------------------------------------------------------------------------------------- state
-
-
-@struct.dataclass
-class RunningStats:
-    """Running mean / variance of observations (population variance) and their count."""
-
-    mean: jax.Array  # (D,)
-    var: jax.Array  # (D,)
-    count: jax.Array  # ()
-
-    @classmethod
-    def create(cls, dim: int = OL.OBS_SIZE) -> RunningStats:
-        return cls(jnp.zeros((dim,), jnp.float32), jnp.ones((dim,), jnp.float32),
-                   jnp.asarray(1e-4, jnp.float32))
-
-    def normalize(self, x, clip: float):
-        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + _NORM_EPS), -clip, clip)
-
-    def merge(self, b_mean, b_var, b_count) -> RunningStats:
-        """Chan et al.'s parallel update with a batch of moments."""
-        tot = self.count + b_count
-        delta = b_mean - self.mean
-        mean = self.mean + delta * (b_count / tot)
-        m2 = self.var * self.count + b_var * b_count + delta**2 * (self.count * b_count / tot)
-        return RunningStats(mean, m2 / tot, tot)
 
 
 @struct.dataclass
@@ -208,9 +185,7 @@ class PPO:
 
             tracks, _ = load_trackset(list(cfg.track))
         self.tracks = tracks
-        self.env = RaceEnv(EnvConfig(num_agents=cfg.num_agents, substeps=cfg.substeps,
-                                     lidar_iterations=cfg.lidar_iterations,
-                                     lidar_refine_iterations=cfg.lidar_refine_iterations))
+        self.env = RaceEnv(env_config(cfg))
         self.n = cfg.envs_per_device
         self.n_pp, self.n_pool, self.n_self = cfg.env_split()
         self.A = cfg.num_agents
@@ -218,18 +193,16 @@ class PPO:
         swap = np.full((self.n,), cfg.start_swap_prob, np.float32)
         swap[: self.n_pp] = cfg.pursuit_swap_prob
         per_env_swap = bool(np.any(swap != swap[0]))
-        self.base_params = self.env.default_params(
-            tracks, max_time=float(cfg.max_time), speed_max=float(cfg.speed_max),
-            start_gap=tuple(float(g) for g in cfg.start_gap),
-            start_swap_prob=jnp.asarray(swap) if per_env_swap else float(swap[0]))
+        self.base_params = self.env.default_params(tracks, **dict(
+            env_param_kwargs(cfg),
+            start_swap_prob=jnp.asarray(swap) if per_env_swap else float(swap[0])))
         axes = None
         if per_env_swap:
             axes = jax.tree.map(lambda _: None, self.base_params)
             axes = axes.replace(start_swap_prob=0)
         self._driver_params = self.base_params.replace(start_swap_prob=0.0)
         self.venv = VecEnv(self.env, self.n, params_axes=axes)
-        self.net = ActorCritic(action_dim=2, hidden=tuple(cfg.hidden), activation=cfg.activation,
-                               init_log_std=float(cfg.init_log_std))
+        self.net = make_network(cfg)
         self.batch_rows = cfg.num_steps * self.R  # per device
         self.mb_size = self.batch_rows // cfg.num_minibatches
         if self.mb_size < 1:
@@ -293,13 +266,8 @@ class PPO:
         return stats.normalize(obs, self.cfg.obs_clip)
 
     def policy(self, params, stats, obs):
-        """(distribution, value) for raw obs (..., 162)."""
-        mean_pre, log_std, value = self.net.apply(params, self.normalize(stats, obs))
-        return make_dist(self.cfg.action_dist, mean_pre, log_std), value
-
-    def act_deterministic(self, params, stats, obs):
-        """Deterministic actions (..., 2) in [-1, 1] for raw obs (evaluation / export)."""
-        return self.policy(params, stats, obs)[0].mode()
+        """(distribution, value) for raw obs (..., 162): `jaxrace.train.policy.distribution`."""
+        return distribution(self.cfg, params, stats, obs, self.net)
 
     # ------------------------------------------------------------------ init
     def _init_local(self, key, hparams: HyperParams | None = None) -> TrainState:
@@ -631,100 +599,3 @@ def make_train(config: Config, tracks=None):
 
     train.ppo = ppo
     return train
-
-
-def make_evaluate(config: Config, tracks=None, num_envs: int = 200, max_time: float | None = None,
-                  opp_speed: float = 1.5, start_gap=(2.0, 8.0), lookahead: float | None = None):
-    """Deterministic evaluation of car 0 against a pure-pursuit car starting `start_gap` m ahead.
-
-    Returns `evaluate(params, obs_norm, key) -> dict` of per-episode arrays (num_envs,), one
-    episode per env: crashed (car 0), collision (any car), car_collision, ahead (car 0 leads at
-    the end and did not crash), overtakes, laps, lap_time (s, first full lap from the standing
-    start, overtake included; 0 if none), best_lap_time (s, fastest completed lap; laps after
-    the first are flying laps), distance (m), time (s). `summarize_eval` turns it into rates.
-    Both cars start at rest; the episode ends at a crash of either car or after max_time s.
-    """
-    if config.num_agents != 2:
-        raise ValueError("make_evaluate needs num_agents == 2")
-    if tracks is None:
-        from jaxrace.tracks.registry import load_trackset
-
-        tracks, _ = load_trackset(list(config.track))
-    cfg = config.replace(num_envs=num_envs, num_devices=1, pursuit_frac=0.0, pool_frac=0.0,
-                         num_minibatches=1, start_gap=tuple(start_gap), start_swap_prob=0.0,
-                         max_time=float(max_time or config.max_time),
-                         opp_speed=(opp_speed, opp_speed))
-    ppo = PPO(cfg, tracks)
-    env = ppo.env
-    la = config.opp_lookahead if lookahead is None else lookahead
-    steps = math.ceil(cfg.max_time / (0.01 * cfg.substeps)) + 1
-
-    def one(params, stats, key):
-        envp = ppo.base_params.replace(rewards=HyperParams.from_config(cfg).rewards)
-        _, st = env.reset(key, envp)
-        f = jnp.float32
-        z = jnp.zeros((), f)
-        rec0 = {"done": jnp.zeros((), bool), **{k: z for k in (
-            "crashed", "collision", "car_collision", "ahead", "overtakes", "laps", "lap_time",
-            "best_lap_time", "distance", "time")}}
-
-        def body(c, k):
-            st, rec = c
-            a0 = ppo.act_deterministic(params, stats, st.last_obs[0])
-            a1 = drivers.pure_pursuit(st, envp, la, opp_speed)[1]
-            _, st2, _, done, info = env.step(k, st, jnp.stack([a0, a1]), envp)
-            live = ~rec["done"]
-            first_lap = (rec["lap_time"] == 0) & (info["lap_time"][0] > 0)
-            lap_done = info["new_lap"][0] & (info["lap_time"][0] > 0)
-            best = jnp.where(rec["best_lap_time"] > 0,
-                             jnp.minimum(rec["best_lap_time"], info["lap_time"][0]),
-                             info["lap_time"][0])
-            upd = lambda old, new: jnp.where(live & done, new, old)
-            rec = {
-                "done": rec["done"] | done,
-                "crashed": upd(rec["crashed"], info["terminated"][0].astype(f)),
-                "collision": upd(rec["collision"], info["terminated"].any().astype(f)),
-                "car_collision": upd(rec["car_collision"], info["car_collision"].any().astype(f)),
-                "ahead": upd(rec["ahead"], (st2.lead[0] & ~info["terminated"][0]).astype(f)),
-                "overtakes": upd(rec["overtakes"], info["overtakes"][0].astype(f)),
-                "laps": upd(rec["laps"], info["laps"][0].astype(f)),
-                "lap_time": jnp.where(live & first_lap, info["lap_time"][0], rec["lap_time"]),
-                "best_lap_time": jnp.where(live & lap_done, best, rec["best_lap_time"]),
-                "distance": upd(rec["distance"], st2.race_pos[0] - st2.start_pos[0]),
-                "time": upd(rec["time"], info["time"]),
-            }
-            return (st2, rec), None
-
-        (_, rec), _ = jax.lax.scan(body, (st, rec0), jax.random.split(key, steps))
-        rec.pop("done")
-        return rec
-
-    def evaluate(params, obs_norm, key):
-        return jax.vmap(one, (None, None, 0))(params, obs_norm, jax.random.split(key, num_envs))
-
-    return evaluate
-
-
-def summarize_eval(rec: dict, ref_lap_time: float | None = None) -> dict:
-    """Rates and means of make_evaluate's per-episode record (host numpy)."""
-    r = {k: np.asarray(v) for k, v in rec.items()}
-    laps = r["lap_time"] > 0
-    out = {
-        "episodes": int(r["crashed"].size),
-        "success_rate": float(np.mean(r["ahead"])),  # ahead at the end, no crash of car 0
-        "overtake_rate": float(np.mean(r["overtakes"] > 0)),
-        "collision_rate": float(np.mean(r["collision"])),
-        "car_collision_rate": float(np.mean(r["car_collision"])),
-        "crash_rate": float(np.mean(r["crashed"])),
-        "lap_rate": float(np.mean(laps)),
-        "lap_time": float(np.mean(r["lap_time"][laps])) if laps.any() else None,
-        "mean_speed": float(np.mean(r["distance"] / np.maximum(r["time"], 1e-6))),
-    }
-    best = r["best_lap_time"] > 0
-    out["best_lap_time"] = float(np.mean(r["best_lap_time"][best])) if best.any() else None
-    if ref_lap_time:
-        out["lap_time_ref"] = float(ref_lap_time)
-        for k in ("lap_time", "best_lap_time"):
-            if out[k]:
-                out[f"{k}_ratio"] = out[k] / float(ref_lap_time)
-    return out

@@ -1,0 +1,224 @@
+"""The trained policy on its own: normaliser, actor forward, the Config -> env mapping, loading.
+
+    pol = load_policy("runs/x")                     # a run dir or its checkpoint/ folder
+    act = pol.act                                   # jittable act(pparams, obs, key=None)
+    a = act(pol.pparams, obs)                       # (..., 2) in [-1, 1], deterministic mean
+    a = act(pol.pparams, obs, key)                  # sampled (the rollout's distribution)
+    env = RaceEnv(env_config(pol.config)); envp = env.default_params(ts, **env_param_kwargs(cfg))
+
+Nothing here builds a trainer, an env or an optimiser: the trainer (`ppo.PPO`), the exporter
+and the evaluator all call these functions, so the policy is written once.
+
+Observation normaliser: z = clip((obs - mean) / sqrt(var + NORM_EPS), -clip, clip) with the
+running population mean / variance of `RunningStats` (Chan's parallel merge), applied when
+Config.norm_obs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxrace.env.core import EnvConfig, EnvParams
+from jaxrace.observation import layout as OL
+from jaxrace.train.checkpoint import META_FILE, CheckpointError, load_raw
+from jaxrace.train.config import Config
+from jaxrace.train.networks import LOG_STD_MAX, LOG_STD_MIN, ActorCritic, make_dist
+
+__all__ = [
+    "NORM_EPS",
+    "CheckpointPolicy",
+    "RunningStats",
+    "action_limits",
+    "distribution",
+    "env_config",
+    "env_param_kwargs",
+    "load_policy",
+    "make_act",
+    "make_network",
+    "resolve_checkpoint",
+]
+
+NORM_EPS = 1e-4  # added to the running variance before the square root
+
+
+@struct.dataclass
+class RunningStats:
+    """Running mean / variance of observations (population variance) and their count."""
+
+    mean: jax.Array  # (D,)
+    var: jax.Array  # (D,)
+    count: jax.Array  # ()
+
+    @classmethod
+    def create(cls, dim: int = OL.OBS_SIZE) -> RunningStats:
+        return cls(jnp.zeros((dim,), jnp.float32), jnp.ones((dim,), jnp.float32),
+                   jnp.asarray(1e-4, jnp.float32))
+
+    def normalize(self, x, clip: float):
+        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + NORM_EPS), -clip, clip)
+
+    def merge(self, b_mean, b_var, b_count) -> RunningStats:
+        """Chan et al.'s parallel update with a batch of moments."""
+        tot = self.count + b_count
+        delta = b_mean - self.mean
+        mean = self.mean + delta * (b_count / tot)
+        m2 = self.var * self.count + b_var * b_count + delta**2 * (self.count * b_count / tot)
+        return RunningStats(mean, m2 / tot, tot)
+
+
+# ------------------------------------------------------------------------------ network / forward
+
+
+def make_network(cfg: Config) -> ActorCritic:
+    """The ActorCritic of a Config (2 actions: steering, speed)."""
+    return ActorCritic(action_dim=2, hidden=tuple(cfg.hidden), activation=cfg.activation,
+                       init_log_std=float(cfg.init_log_std))
+
+
+def distribution(cfg: Config, params, obs_norm: RunningStats, obs, net: ActorCritic | None = None):
+    """(action distribution, value) of raw observations (..., 162) under Config `cfg`."""
+    net = make_network(cfg) if net is None else net
+    x = obs_norm.normalize(obs, cfg.obs_clip) if cfg.norm_obs else obs
+    mean_pre, log_std, value = net.apply(params, x)
+    return make_dist(cfg.action_dist, mean_pre, log_std), value
+
+
+def make_act(cfg: Config):
+    """Jittable `act(pparams, obs (..., 162), key=None) -> actions (..., 2)` in env form.
+
+    pparams = (params, obs_norm). key None: the deterministic action (distribution mode, the
+    bounded mean); a key: one sample of the rollout's distribution (the env clips it to [-1, 1]).
+    """
+    net = make_network(cfg)
+
+    def act(pparams, obs, key=None):
+        dist, _ = distribution(cfg, pparams[0], pparams[1], obs, net)
+        if key is None:
+            return dist.mode()
+        return dist.to_env(dist.sample(key))
+
+    return act
+
+
+# ------------------------------------------------------------------------------ Config -> env
+
+
+def env_config(cfg: Config, **static) -> EnvConfig:
+    """The EnvConfig a policy of `cfg` trains in (cars, sub-steps, LiDAR budget); `static`
+    overrides or adds EnvConfig fields (e.g. num_agents=1, scan_mode="full")."""
+    kw = dict(num_agents=cfg.num_agents, substeps=cfg.substeps,
+              lidar_iterations=cfg.lidar_iterations,
+              lidar_refine_iterations=cfg.lidar_refine_iterations)
+    kw.update(static)
+    return EnvConfig(**kw)
+
+
+def env_param_kwargs(cfg: Config) -> dict:
+    """`RaceEnv.default_params` keyword overrides of `cfg` (episode s, speed cap m/s, start)."""
+    return dict(max_time=float(cfg.max_time), speed_max=float(cfg.speed_max),
+                start_gap=tuple(float(g) for g in cfg.start_gap),
+                start_swap_prob=float(cfg.start_swap_prob))
+
+
+def action_limits(cfg: Config) -> dict:
+    """The action scaling and timing of `cfg`'s env, without building it: steer_max (rad),
+    speed_min / speed_max (m/s), dt and control_period (s), substeps."""
+    fields = EnvParams.__dataclass_fields__
+    kw = env_param_kwargs(cfg)
+    get = lambda k: float(kw[k]) if k in kw else float(fields[k].default)
+    dt = get("dt")
+    return {"steer_max": get("steer_max"), "speed_min": get("speed_min"),
+            "speed_max": get("speed_max"), "dt": dt, "substeps": int(cfg.substeps),
+            "control_period": dt * cfg.substeps}
+
+
+# ------------------------------------------------------------------------------ loading
+
+
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """The checkpoint directory of `path`: the directory itself or its ``checkpoint/`` (a run
+    directory of jaxrace-train). CheckpointError when neither holds a checkpoint."""
+    p = Path(path)
+    if (p / META_FILE).is_file():
+        return p
+    if (p / "checkpoint" / META_FILE).is_file():
+        return p / "checkpoint"
+    raise CheckpointError(f"no checkpoint at {p} (neither {p / META_FILE} nor "
+                          f"{p / 'checkpoint' / META_FILE} exists)")
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointPolicy:
+    """A trained policy: its params, normaliser, Config and jittable `act` (see make_act)."""
+
+    params: Any
+    obs_norm: RunningStats
+    config: Config
+    act: Any
+    update: int | None = None  # updates trained
+    path: Path | None = None  # the checkpoint directory
+    created: str | None = None  # when the checkpoint was written
+
+    @property
+    def pparams(self):
+        """(params, obs_norm): the traced first argument of `act`."""
+        return (self.params, self.obs_norm)
+
+    @property
+    def action_std(self) -> list[float]:
+        """The learned state-independent action std (steer, speed), pre-squash units."""
+        ls = np.asarray(self.params["params"]["log_std"], np.float64)
+        return np.exp(np.clip(ls, LOG_STD_MIN, LOG_STD_MAX)).tolist()
+
+
+def load_policy(checkpoint: str | os.PathLike) -> CheckpointPolicy:
+    """The policy of a checkpoint (its directory or the run directory holding ``checkpoint/``).
+
+    The stored weights are checked against the network the stored Config describes (names,
+    shapes), raising CheckpointError naming the mismatch.
+    """
+    p = resolve_checkpoint(checkpoint)
+    sd, meta = load_raw(p)
+    try:
+        cfg = Config.from_dict(meta["config"]).replace(num_devices=1)
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"checkpoint {p} has an unreadable config: {e}") from None
+    target = jax.eval_shape(make_network(cfg).init, jax.random.PRNGKey(0),
+                            jnp.zeros((1, OL.OBS_SIZE), jnp.float32))
+    try:
+        raw, norm = sd["params"], sd["obs_norm"]
+        stats = RunningStats(*(jnp.asarray(np.asarray(norm[k], np.float32))
+                               for k in ("mean", "var", "count")))
+    except (KeyError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {p} has no policy (params / obs_norm): {e}") from None
+    flat_t = jax.tree_util.tree_flatten_with_path(target)[0]
+    leaves = []
+    for path, t in flat_t:
+        node = raw
+        names = [getattr(k, "key", str(k)) for k in path]
+        try:
+            for k in names:
+                node = node[k]
+        except (KeyError, TypeError):
+            raise CheckpointError(f"checkpoint {p} lacks params {'/'.join(names)} of the "
+                                  f"network its config describes (hidden {cfg.hidden})") from None
+        a = np.asarray(node)
+        if a.shape != t.shape:
+            raise CheckpointError(f"checkpoint {p}: params {'/'.join(names)} have shape "
+                                  f"{a.shape}, its config (hidden {cfg.hidden}) needs {t.shape}")
+        leaves.append(jnp.asarray(a, t.dtype))
+    params = jax.tree.unflatten(jax.tree.structure(target), leaves)
+    if stats.mean.shape != (OL.OBS_SIZE,) or stats.var.shape != (OL.OBS_SIZE,):
+        raise CheckpointError(f"checkpoint {p}: obs_norm mean / var must be ({OL.OBS_SIZE},), "
+                              f"got {stats.mean.shape} / {stats.var.shape}")
+    return CheckpointPolicy(params=params, obs_norm=stats, config=cfg, act=make_act(cfg),
+                            update=meta.get("update"), path=p,
+                            created=meta.get("created"))
