@@ -31,16 +31,15 @@ def random_inputs(track: str, seed: int, hidden, head_scale: float, activation: 
     import jax
     import jax.numpy as jnp
 
-    from jaxrace.env.core import EnvParams
     from jaxrace.observation import layout as OL
     from jaxrace.tracks.registry import load_trackset
     from jaxrace.train.config import Config
-    from jaxrace.train.networks import ActorCritic
+    from jaxrace.train.export import env_dict_of
+    from jaxrace.train.policy import NORM_EPS, make_network
 
     cfg = Config().replace(track=(track,), hidden=tuple(hidden), activation=activation,
                            action_dist=action_dist)
-    net = ActorCritic(hidden=cfg.hidden, activation=cfg.activation,
-                      init_log_std=cfg.init_log_std)
+    net = make_network(cfg)
     params = jax.tree.map(np.array, net.init(jax.random.PRNGKey(seed),
                                                jnp.zeros((1, OL.OBS_SIZE))))
     params["params"]["actor_out"]["kernel"] = params["params"]["actor_out"]["kernel"] * head_scale
@@ -50,15 +49,10 @@ def random_inputs(track: str, seed: int, hidden, head_scale: float, activation: 
     if demo_speed is not None:
         _pursuit_units(params["params"], cfg, demo_speed)
         mean = np.zeros(OL.OBS_SIZE, np.float32)
-        var = np.full(OL.OBS_SIZE, 1.0 - 1e-4, np.float32)  # sqrt(var + eps) = 1
+        var = np.full(OL.OBS_SIZE, 1.0 - NORM_EPS, np.float32)  # sqrt(var + eps) = 1
     ts, _ = load_trackset([track])
-    d = EnvParams.__dataclass_fields__
-    env = {"steer_max": d["steer_max"].default, "speed_min": d["speed_min"].default,
-           "speed_max": cfg.speed_max, "dt": d["dt"].default, "substeps": cfg.substeps,
-           "lidar_iterations": cfg.lidar_iterations,
-           "lidar_refine_iterations": cfg.lidar_refine_iterations}
     return dict(params=params, obs_mean=mean, obs_var=var, obs_count=1.0,
-                config_dict=cfg.to_dict(), env_dict=env, raceline_xy=np.asarray(ts.line_xy[0]),
+                config_dict=cfg.to_dict(), env_dict=env_dict_of(cfg), raceline_xy=np.asarray(ts.line_xy[0]),
                 raceline_length=float(ts.length[0]), track=track,
                 source={"random_init": seed, "head_scale": head_scale, "demo_speed": demo_speed})
 
@@ -66,14 +60,14 @@ def random_inputs(track: str, seed: int, hidden, head_scale: float, activation: 
 def _pursuit_units(p: dict, cfg, speed: float) -> None:
     """Hidden units 0/1 of every layer carry +-y of the ego's 2nd waypoint (relu pair); the
     head steers atan-free pure pursuit, steer = l 2 y / d^2 (d = 2 m), at a constant speed."""
-    from jaxrace.env.core import EnvParams
     from jaxrace.observation import layout as OL
     from jaxrace.sim.params import VehicleParams
+    from jaxrace.train.policy import action_limits
 
     if cfg.activation != "relu" or cfg.action_dist != "gaussian":
         raise SystemExit("--demo-speed needs --activation relu --action-dist gaussian")
-    d = EnvParams.__dataclass_fields__
-    steer_max, v_lo = d["steer_max"].default, d["speed_min"].default
+    lim = action_limits(cfg)
+    steer_max, v_lo = lim["steer_max"], lim["speed_min"]
     wb = VehicleParams().lf + VehicleParams().lr
     y_slot = OL.EGO_WPTS[0] + 3  # waypoint 2 (2 m ahead), its y; obs = y / POS_SCALE
     gain = wb * 2.0 / 4.0 / steer_max * OL.POS_SCALE  # normalised steer per obs unit

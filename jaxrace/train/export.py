@@ -47,6 +47,7 @@ from jaxrace.observation import layout as OL
 
 __all__ = [
     "checkpoint_export_inputs",
+    "env_dict_of",
     "export_arrays",
     "export_checkpoint",
     "flax_params_from_policy",
@@ -182,6 +183,16 @@ def save_policy(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Pa
 # ----------------------------------------------------------------------------- checkpoint adapter
 
 
+def env_dict_of(cfg) -> dict:
+    """The policy file's ``env`` entry of a trainer Config: `jaxrace.train.policy.action_limits`
+    plus the cars and the LiDAR budget it trained with."""
+    from jaxrace.train.policy import action_limits
+
+    return dict(action_limits(cfg), num_agents=cfg.num_agents,
+                lidar_iterations=cfg.lidar_iterations,
+                lidar_refine_iterations=cfg.lidar_refine_iterations)
+
+
 def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = None) -> dict:
     """export_arrays' keyword inputs from a `jaxrace.train.checkpoint` directory, or a run
     directory holding one as ``checkpoint/`` (imports JAX).
@@ -193,19 +204,16 @@ def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = 
     import jax
 
     from jaxrace.tracks.registry import load_trackset
-    from jaxrace.train.policy import action_limits, load_policy
+    from jaxrace.train.policy import load_policy
 
     pol = load_policy(checkpoint)
     cfg = pol.config
     track = track or cfg.track[0]
     ts, _ = load_trackset([track])
-    env_dict = dict(action_limits(cfg), num_agents=cfg.num_agents,
-                    lidar_iterations=cfg.lidar_iterations,
-                    lidar_refine_iterations=cfg.lidar_refine_iterations)
     norm = pol.obs_norm
     return dict(params=jax.tree.map(np.asarray, pol.params), obs_mean=np.asarray(norm.mean),
                 obs_var=np.asarray(norm.var), obs_count=np.asarray(norm.count),
-                config_dict=cfg.to_dict(), env_dict=env_dict,
+                config_dict=cfg.to_dict(), env_dict=env_dict_of(cfg),
                 raceline_xy=np.asarray(ts.line_xy[0]), raceline_length=float(ts.length[0]),
                 track=str(track),
                 source={"checkpoint": os.path.abspath(os.fspath(pol.path)),
