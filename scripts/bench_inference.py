@@ -39,11 +39,6 @@ from jaxrace.car import ObservationBuilder, Policy
 from jaxrace.observation import layout as OL
 
 
-def body_vel(x: np.ndarray) -> np.ndarray:
-    """[vx, vy, yaw rate] (body frame) from env car states x (..., 7)."""
-    return np.stack([x[..., 3] * np.cos(x[..., 6]), x[..., 3] * np.sin(x[..., 6]), x[..., 5]], -1)
-
-
 def simulate(policy: Policy, track: str, envs: int, steps: int, seed: int) -> dict:
     """(steps, envs, ...) numpy records of a two-car rollout with the full scan."""
     import jax
@@ -74,7 +69,7 @@ def simulate(policy: Policy, track: str, envs: int, steps: int, seed: int) -> di
             a = jnp.clip(a + 0.25 * jax.random.normal(k1, a.shape), -1.0, 1.0)
             obs, st2, _, _, info = venv.step(k2, st, a, params)
             return st2, dict(obs=obs[:, 0], scan=info["scan"][:, 0], pose=st2.cars.pose,
-                             x=st2.cars.x, s=st2.s[:, 0], prev=st2.prev_action[:, 0],
+                             vel=st2.cars.body_velocity, s=st2.s[:, 0], prev=st2.prev_action[:, 0],
                              gap=st2.race_pos[:, 1] - st2.race_pos[:, 0],
                              valid=info["valid"])
 
@@ -109,7 +104,7 @@ def main(argv=None) -> int:
     if pol.raceline_xy is None:
         ap.error("the policy file has no raceline")
     T, E = rec["obs"].shape[:2]
-    v = body_vel(rec["x"])
+    v = rec["vel"]
 
     def rebuild(seed_gap: bool):
         """Car 0's obs rebuilt from state + scan; seed_gap: start each episode's race gap at the

@@ -30,11 +30,6 @@ import numpy as np
 from jaxrace.car import Driver, ObservationBuilder, Policy
 
 
-def body_vel(x: np.ndarray) -> np.ndarray:
-    """[vx, vy, yaw rate] (body frame) from an env car state x (7,)."""
-    return np.array([x[3] * np.cos(x[6]), x[3] * np.sin(x[6]), x[5]])
-
-
 def slot_name(i) -> str:
     """The obs_layout slot holding observation index i."""
     from jaxrace.observation import layout as OL
@@ -105,11 +100,10 @@ def main(argv=None) -> int:
             if t == 0:
                 a0 = hold
             elif mode == "numpy":
-                x = np.asarray(st.cars.x)
+                vel = np.asarray(st.cars.body_velocity)
                 pose = np.asarray(st.cars.pose)
-                opp = (pose[1], body_vel(x[1])) if two else (None, None)
-                steer, speed = driver.step(np.asarray(info["scan"][0]), pose[0], body_vel(x[0]),
-                                           *opp)
+                opp = (pose[1], vel[1]) if two else (None, None)
+                steer, speed = driver.step(np.asarray(info["scan"][0]), pose[0], vel[0], *opp)
                 d = np.abs(driver.last_obs - np.asarray(obs[0]))
                 if d.max() > rec["obs_err"]:
                     rec["obs_err"], rec["obs_err_slot"] = float(d.max()), int(d.argmax())

@@ -71,13 +71,17 @@ def rewrite_meta(src, dst, **changes) -> Path:
     return Path(dst)
 
 
-def wall_scan(pose, radius_in: float = RADIUS - 1.1, radius_out: float = RADIUS + 1.1):
-    """(1080,) ranges (m) of an ideal LiDAR at pose [x, y, yaw] inside a circular corridor."""
+def wall_scan(pose, radius_in: float = RADIUS - 1.1, radius_out: float = RADIUS + 1.1,
+              opp=None):
+    """(1080,) ranges (m) of an ideal LiDAR at pose [x, y, yaw] inside a circular corridor,
+    with the opponent's body box (CAR_LENGTH x CAR_WIDTH at pose `opp`) if given."""
     x, y, yaw = pose
     ang = yaw + ANGLE_MIN + ANGLE_INC * np.arange(OL.NUM_BEAMS_FULL)
     d = np.stack([np.cos(ang), np.sin(ang)], 1)
     p = np.array([x, y])
     best = np.full(len(ang), np.inf)
+    if opp is not None:
+        best = np.minimum(best, _box_hits(p, d, opp))
     for r in (radius_in, radius_out):
         b = d @ p
         c = p @ p - r * r
@@ -88,3 +92,40 @@ def wall_scan(pose, radius_in: float = RADIUS - 1.1, radius_out: float = RADIUS 
             hit = ok & (t > 1e-6)
             best = np.where(hit & (t < best), t, best)
     return np.minimum(best, 30.0)
+
+
+def _box_hits(p, d, box_pose):
+    """Ray parameters (m) where rays p + t d first hit the car box at box_pose (inf: miss)."""
+    from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
+
+    bx, by, byaw = box_pose
+    c, s = np.cos(byaw), np.sin(byaw)
+    hl, hw = CAR_LENGTH / 2, CAR_WIDTH / 2
+    corners = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]]) @ np.array(
+        [[c, s], [-s, c]]) + [bx, by]
+    best = np.full(len(d), np.inf)
+    for k in range(4):
+        a, e = corners[k], corners[(k + 1) % 4] - corners[k]
+        den = d[:, 0] * e[1] - d[:, 1] * e[0]
+        w = a - p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (w[0] * e[1] - w[1] * e[0]) / den
+            u = (w[0] * d[:, 1] - w[1] * d[:, 0]) / den
+        hit = (np.abs(den) > 1e-12) & (t > 0) & (u >= 0) & (u <= 1)
+        best = np.where(hit & (t < best), t, best)
+    return best
+
+
+def camera_frame(ego, opp, camera_mount, depth_offset, range_model, t):
+    """An ideal camera detection (controller.CameraDetection) of `opp` from `ego` (Odometry or
+    [x, y, yaw]) for a camera at camera_mount (x, y, yaw) with the given range model."""
+    from jaxrace.car.controller import CameraDetection
+    from jaxrace.geometry import to_local
+
+    mx, my, myaw = camera_mount
+    rel = to_local(np.array([opp[0], opp[1]], float), np.array(ego[:3], float))
+    dxy = rel - np.array([mx, my])
+    r = float(np.hypot(*dxy))
+    a, b, c = range_model
+    return CameraDetection(float(np.arctan2(dxy[1], dxy[0]) - myaw), a / (r - c) - b,
+                           r - depth_offset, t)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from car_helpers import ANGLE_INC, ANGLE_MIN, RADIUS, wall_scan, write_policy
+from car_helpers import ANGLE_INC, ANGLE_MIN, RADIUS, camera_frame, wall_scan, write_policy
 
 from jaxrace.car import CarController, ControllerConfig, Driver, Policy
 from jaxrace.car.controller import CameraDetection, LaserScan, Odometry
@@ -189,7 +189,8 @@ class ScriptedEstimator:
 def test_lost_opponent_reads_as_no_opponent_and_is_reacquired(policy):
     ahead = lambda t: _on_circle(0.05 * 40 * t + 0.35, t=t)
     est = ScriptedEstimator(ahead, lambda t: not (1.0 <= t < 2.0))
-    ctl = CarController(policy, ControllerConfig(opponent="estimator"), estimator=est)
+    ctl = CarController(policy, ControllerConfig(opponent="estimator", defer_estimator=False),
+                        estimator=est)
     ref = Driver(policy)
     states = []
     for k in range(120):
@@ -220,9 +221,43 @@ def test_lost_opponent_reads_as_no_opponent_and_is_reacquired(policy):
     assert math.isnan(est.frames[0][1].depth)
 
 
+def test_deferred_estimator_runs_after_the_command(policy):
+    """defer_estimator: the command uses the previous scan's estimate moved at its velocity;
+    the estimator itself runs in after_command (or, if that is skipped, before the next one)."""
+    calls = []
+    opp = lambda t: Odometry(1.0 + 2.0 * t, 2.0, 0.5, 2.0, 0.1, 0.4, t)
+    est = ScriptedEstimator(opp, lambda t: True)
+    update = est.update
+    est.update = lambda t, *a, **kw: (calls.append(t), update(t, *a, **kw))[1]
+    ctl = CarController(policy, ControllerConfig(opponent="estimator"), estimator=est)
+    odom = _on_circle(0.0)
+    ctl.on_pose(odom)
+    assert ctl.on_scan(_scan(odom)).reason is None
+    assert calls == [] and not ctl.opponent_ok  # nothing estimated yet: no opponent
+    ctl.after_command()
+    assert calls == [0.0]
+    ctl.on_pose(odom._replace(stamp=0.025))
+    ctl.on_scan(_scan(odom, t=0.025))
+    assert calls == [0.0] and ctl.opponent_ok
+    pose, vel = ctl.opponent_state
+    o = opp(0.0)
+    c, s = math.cos(o.yaw), math.sin(o.yaw)
+    dt = 0.025
+    np.testing.assert_allclose(pose, [o.x + (c * o.vx - s * o.vy) * dt,
+                                      o.y + (s * o.vx + c * o.vy) * dt, o.yaw + o.yaw_rate * dt])
+    np.testing.assert_allclose(vel, o[3:6])
+    ctl.on_scan(_scan(odom, t=0.05))  # after_command skipped: caught up before this command
+    assert calls == [0.0, 0.025]
+    ctl.after_command()
+    ctl.on_pose(odom._replace(stamp=1.0))
+    ctl.on_scan(_scan(odom, t=1.0))  # the last estimate is 0.95 s old: not used
+    assert not ctl.opponent_ok
+
+
 def test_late_camera_detections_are_dropped(policy):
     est = ScriptedEstimator(lambda t: _on_circle(0.4, t=t), lambda t: True)
-    ctl = CarController(policy, ControllerConfig(opponent="estimator"), estimator=est)
+    ctl = CarController(policy, ControllerConfig(opponent="estimator", defer_estimator=False),
+                        estimator=est)
     odom = _on_circle(0.0, t=1.0)
     ctl.on_pose(odom)
     ctl.on_detection(CameraDetection(0.0, 40.0, 2.0, 0.98))
@@ -253,20 +288,6 @@ def test_truth_opponent_in_simulation(policy):
     assert not ctl.opponent_ok and not ctl.driver.last_obs[OPP].any()
 
 
-def _camera_frame(ego, opp, settings, t):
-    """An ideal camera detection of `opp` from `ego` (both Odometry) for the settings' mount."""
-    from jaxrace.geometry import to_local
-
-    mx, my, myaw = settings.camera_mount
-    rel = to_local(np.array([opp.x, opp.y]), np.array(ego[:3]))
-    d = rel - np.array([mx, my])
-    r = float(np.hypot(*d))
-    bearing = math.atan2(d[1], d[0]) - myaw
-    a, b, c = ControllerConfig().range_model
-    h = a / (r - c) - b
-    return CameraDetection(bearing, h, r - settings.depth_offset, t)
-
-
 def test_estimator_tracks_loses_and_reacquires_a_camera_target(policy):
     """The real estimator wired in: camera frames start and hold a track; without them it is
     no longer trusted after its max age and the observation says "no opponent"; they bring
@@ -281,7 +302,9 @@ def test_estimator_tracks_loses_and_reacquires_a_camera_target(policy):
         opp = _on_circle(2.0 * t / RADIUS + 0.4, t=t)
         ctl.on_pose(odom)
         if k % 4 == 0 and not (2.5 <= t < 5.5):
-            ctl.on_detection(_camera_frame(odom, opp, SIM_SETTINGS, t))
+            ctl.on_detection(camera_frame(odom, opp, SIM_SETTINGS.camera_mount,
+                                          SIM_SETTINGS.depth_offset,
+                                          ControllerConfig().range_model, t))
         cmd = ctl.on_scan(_scan(odom))
         assert cmd.reason is None
         ok.append(ctl.opponent_ok)

@@ -4,6 +4,7 @@
     ctl.on_pose(Odometry(x, y, yaw, vx, vy, yaw_rate, stamp))      # localiser, map frame
     ctl.on_detection(Detection(bearing, box_height, depth, stamp))  # camera pipeline
     cmd = ctl.on_scan(LaserScan(ranges, angle_min, angle_increment, stamp), now)   # one cycle
+    ctl.after_command()                # publish cmd first: the estimator's share of the cycle
     stop = ctl.watchdog(now)           # from a timer: a zero-speed Command when a sensor is stale
     last = ctl.shutdown(now)           # the final zero-speed command
 
@@ -16,7 +17,9 @@ publishes the returned `Command` s. Every cycle (one scan in, one command out):
 2. The opponent: the numpy estimator (`jaxrace.perception.estimator.OpponentEstimator`) on the
    scan's LiDAR detections and the queued camera detections; while its track is not
    trustworthy the policy sees the "no opponent" observation it was trained with (zeros). In
-   simulation the true opponent odometry may stand in (``opponent="truth"``).
+   simulation the true opponent odometry may stand in (``opponent="truth"``). By default
+   (``defer_estimator``) the estimator runs in `after_command`, once the command is out, and
+   the command uses the previous scan's estimate moved to this scan's time.
 3. `jaxrace.car.Driver`: observation and policy. A `SensorFault` (dead scan, non-finite pose),
    any other bad input or a non-finite action -> speed 0 with the reason.
 4. The command clipped to the policy file's limits.
@@ -113,6 +116,9 @@ class ControllerConfig:
     (a, b, c) of the box-height range ``a / (h + b) + c`` (m from px; default the simulated
     camera's `SIM_RANGE_MODEL`: fit the real camera's). simulate_camera: with the estimator and
     `on_opponent` truth, also feed the estimator simulated camera frames (simulation only).
+    defer_estimator: run the estimator after the command is out (`after_command`); the
+    command then uses the previous scan's estimate moved to this scan's time at its own
+    velocity and yaw rate (the LiDAR detector takes milliseconds, the estimate ages 1 scan).
     opponent_timeout: truth older than this is treated as lost (s).
     """
 
@@ -123,6 +129,7 @@ class ControllerConfig:
     lidar_rate: float = 1.5
     range_model: tuple = (227.67041, 23.753362, -0.27493861)
     simulate_camera: bool = False
+    defer_estimator: bool = True
     opponent_timeout: float = 0.5
     max_bad_fraction: float = MAX_BAD_BEAM_FRACTION
     seed: int = 0
@@ -217,6 +224,8 @@ class CarController:
         self.opponent_truth: Odometry | None = None
         self._detections: list[CameraDetection] = []
         self._t_est = -math.inf  # latest time fed to the estimator
+        self._pending = None  # deferred estimator input (scan, ego pose, ego vel, truth)
+        self._est_out = None  # (time, (pose, body velocity) or None): its latest output
         self.opponent_ok = False
         self.opponent_state = None  # (pose (3,), body velocity (3,)) while ok
         self.n_late_detections = 0
@@ -285,6 +294,15 @@ class CarController:
         """The final zero-speed command (publish it before the node exits)."""
         return self._stop(float(now), "shutdown")
 
+    def after_command(self) -> None:
+        """Run the deferred opponent estimator on the last cycle's scan (call right after
+        publishing its command; with ``defer_estimator`` off there is nothing to do)."""
+        if self._pending is None:
+            return
+        scan, ego_pose, ego_vel, truth = self._pending
+        self._pending = None
+        self._est_out = (scan.stamp, self._estimate(scan, ego_pose, ego_vel, truth))
+
     def cycle(self, now: float) -> Command:
         """One control step on the latest scan and pose at time `now` (s)."""
         stale = self._stale(now)
@@ -340,11 +358,31 @@ class CarController:
             state = None if truth is None else (
                 np.array([truth.x, truth.y, truth.yaw]),
                 np.array([truth.vx, truth.vy, truth.yaw_rate]))
-        else:
+        elif not c.defer_estimator:
             state = self._estimate(scan, ego_pose, ego_vel, truth)
+        else:
+            if self._pending is not None:  # after_command was not called: catch up now
+                self.after_command()
+            state = self._predicted(scan.stamp)
+            self._pending = (scan, ego_pose, ego_vel, truth)
         self.opponent_ok = state is not None
         self.opponent_state = state
         return state
+
+    def _predicted(self, t: float):
+        """The last estimator output moved to time t at its body velocity and yaw rate
+        (constant turn rate and speed), or None (not trustworthy, too old or none)."""
+        if self._est_out is None or self._est_out[1] is None:
+            return None
+        t0, (pose, vel) = self._est_out
+        dt = t - t0
+        if not 0.0 <= dt <= self.config.opponent_timeout:
+            return None
+        x, y, yaw = pose
+        vx, vy, w = vel
+        c, s = math.cos(yaw), math.sin(yaw)
+        out = np.array([x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt, yaw + w * dt])
+        return out, np.asarray(vel, float)
 
     def _estimate(self, scan: LaserScan, ego_pose, ego_vel, truth):
         est = self.estimator
