@@ -137,3 +137,34 @@ def test_shipped_set_sizes_and_readme():
     lab = lens["lab_loop"]
     ext = lab[:, :2].max(axis=0) - lab[:, :2].min(axis=0) + 1.0
     assert np.allclose(ext, (7.0, 3.0), atol=0.05)
+
+
+def test_rounded_polygon_lengths_and_curvature():
+    from jaxrace.curves import curvature, loop_length
+    from jaxrace.tracks.generator import rounded_polygon
+
+    sq = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    p, total, straights = rounded_polygon(sq, 2.0, spacing=0.05)
+    assert total == pytest.approx(40 - 8 * 2.0 + 2 * np.pi * 2.0)
+    assert loop_length(p) == pytest.approx(total, rel=1e-4)
+    assert [b - a for a, b in straights] == pytest.approx([6.0] * 4)
+    k = curvature(p, method="diff")
+    assert k.min() > -1e-9 and k.max() < 0.5 + 0.01  # convex, arcs of radius 2 m
+    on_arc = np.mean(np.abs(k - 0.5) < 0.01)
+    assert on_arc == pytest.approx(2 * np.pi * 2.0 / total, abs=0.01)
+    with pytest.raises(TrackGenError, match="do not fit"):
+        rounded_polygon(sq, 6.0)
+
+
+def test_fill_polygon_matches_skimage():
+    from skimage.draw import polygon
+
+    from jaxrace.tracks.generator import fill_polygon
+
+    rng = np.random.default_rng(0)
+    th = np.sort(rng.uniform(0, 2 * np.pi, 60))
+    r = 30 + 15 * rng.uniform(size=60)
+    rr, cc = 60 + r * np.sin(th), 70 + r * np.cos(th)
+    ref = np.zeros((130, 150), bool)
+    ref[polygon(rr, cc, shape=ref.shape)] = True
+    assert np.array_equal(fill_polygon(rr, cc, ref.shape), ref)

@@ -34,9 +34,13 @@ __all__ = [
     "GeneratedTrack",
     "TrackGenError",
     "check_track",
+    "fill_polygon",
+    "finish_centerline",
     "generate_track",
     "rasterise_track",
+    "rounded_polygon",
     "stadium_centerline",
+    "track_widths",
     "turning_radius",
     "write_map",
     "write_track_files",
@@ -56,7 +60,7 @@ def turning_radius(wheelbase: float = WHEELBASE, max_steer: float = MAX_STEER) -
 
 @dataclasses.dataclass(frozen=True)
 class GeneratedTrack:
-    """centerline (N, 4) [x, y, w_right, w_left] (open loop, CCW), generator parameters,
+    """centerline (N, 4) [x, y, w_right, w_left] (open loop, CCW unless made clockwise), generator parameters,
     the number of candidates drawn, and the checks (length_m, min_radius_m, min_gap_m)."""
 
     centerline: np.ndarray
@@ -123,48 +127,103 @@ def _start_on_straight(p: np.ndarray, spacing: float) -> int:
 # --------------------------------------------------------------------------- generators
 
 
+def rounded_polygon(vertices, radii, spacing: float = 0.1, start: float = 0.0):
+    """Closed loop of straights and circular arcs: the polygon `vertices` (K, 2) [m] (in
+    driving order) with the corner at vertex i rounded by an arc of radius radii[i] [m]
+    tangent to both sides (a fillet; radius 0 keeps the corner).
+
+    Sampled at n = round(L / spacing) points evenly spaced in arc length, the first at arc
+    length `start` [m] from the start of the first vertex's arc. Returns (points (n, 2), lap
+    length L [m], straights: list of (s_begin, s_end) [m] of the straight pieces, in the same
+    arc length). Raises TrackGenError when two fillets on one side do not fit.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    k = len(v)
+    r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (k,)).copy()
+    d_out = np.roll(v, -1, axis=0) - v
+    side = np.hypot(*d_out.T)
+    if k < 3 or np.any(side <= 0) or np.any(r < 0):
+        raise TrackGenError("a rounded polygon needs >= 3 distinct vertices and radii >= 0")
+    w = d_out / side[:, None]
+    u = np.roll(w, 1, axis=0)  # incoming direction at each vertex
+    turn = np.arctan2(u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0], np.einsum("ij,ij->i", u, w))
+    tlen = r * np.tan(0.5 * np.abs(turn))
+    straight = side - tlen - np.roll(tlen, -1)
+    if np.any(straight < -1e-9):
+        i = int(np.argmin(straight))
+        raise TrackGenError(f"fillets at vertices {i} and {(i + 1) % k} do not fit on their side "
+                            f"({side[i]:.2f} m < {tlen[i] + tlen[(i + 1) % k]:.2f} m)")
+    straight = np.maximum(straight, 0.0)
+    arc = r * np.abs(turn)
+    a_pt = v - u * tlen[:, None]  # arc start (tangent point on the incoming side)
+    b_pt = v + w * tlen[:, None]  # arc end
+    sgn = np.sign(turn)
+    centre = a_pt + (sgn * r)[:, None] * np.stack([-u[:, 1], u[:, 0]], axis=1)
+    pieces = np.stack([arc, straight], axis=1).ravel()  # arc 0, straight 0 -> 1, arc 1, ...
+    edges = np.concatenate([[0.0], np.cumsum(pieces)])
+    total = float(edges[-1])
+    n = max(int(round(total / spacing)), 16)
+    sq = (np.arange(n) * (total / n) + start) % total
+    piece = np.clip(np.searchsorted(edges, sq, side="right") - 1, 0, 2 * k - 1)
+    q, along = piece // 2, sq - edges[piece]
+    out = b_pt[q] + along[:, None] * w[q]  # straights
+    is_arc = piece % 2 == 0
+    qa = q[is_arc]
+    phi0 = np.arctan2(*(a_pt[qa] - centre[qa])[:, ::-1].T)
+    phi = phi0 + sgn[qa] * along[is_arc] / np.maximum(r[qa], 1e-12)
+    out[is_arc] = centre[qa] + r[qa, None] * np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    out[is_arc & (r[q] == 0)] = v[q[is_arc & (r[q] == 0)]]
+    straights = [(float(edges[2 * i + 1]), float(edges[2 * i + 2])) for i in range(k) if straight[i] > 0]
+    return out, total, straights
+
+
 def stadium_centerline(outer_size=(7.0, 3.0), width: float = 1.0, corner_radius: float | None = None,
                        spacing: float = 0.1) -> np.ndarray:
     """Rounded-rectangle loop (N, 4) whose outer wall spans outer_size (x, y) [m], CCW,
-    centred on the origin, starting in the middle of the lower straight."""
+    centred on the origin, starting in the middle of the lower straight (corner_radius
+    default: a stadium, half the shorter side)."""
     lx, ly = float(outer_size[0]) - width, float(outer_size[1]) - width
     if lx <= 0 or ly <= 0:
         raise TrackGenError(f"outer size {outer_size} too small for width {width}")
     rc = 0.5 * min(lx, ly) if corner_radius is None else min(float(corner_radius), 0.5 * min(lx, ly))
     if rc <= 0.5 * width:
         raise TrackGenError(f"corner radius {rc:.2f} m must exceed half the width ({0.5 * width:.2f} m)")
-    ax, ay = 0.5 * lx - rc, 0.5 * ly - rc  # straight half-lengths
-    pieces = [2 * ax, 0.5 * np.pi * rc, 2 * ay, 0.5 * np.pi * rc, 2 * ax, 0.5 * np.pi * rc, 2 * ay,
-              0.5 * np.pi * rc]
-    total = float(np.sum(pieces))
-    n = max(int(round(total / spacing)), 16)
-    s = (np.arange(n) * (total / n) + ax) % total  # start mid lower straight, heading +x
-    edges = np.r_[0.0, np.cumsum(pieces)]
-    # segment k: straight (even k) from a corner-tangent point, or a quarter arc (odd k)
-    corners = [(ax, -ay), (ax, ay), (-ax, ay), (-ax, -ay)]
-    starts = [(-ax, -ly / 2), (lx / 2, -ay), (ax, ly / 2), (-lx / 2, ay)]
-    dirs = [(1, 0), (0, 1), (-1, 0), (0, -1)]
-    out = np.zeros((n, 2))
-    for i, si in enumerate(s):
-        k = min(int(np.searchsorted(edges, si, side="right") - 1), 7)
-        u = si - edges[k]
-        q = k // 2
-        if k % 2 == 0:
-            out[i] = np.array(starts[q]) + u * np.array(dirs[q])
-        else:
-            cx, cy = corners[q]
-            ang = -0.5 * np.pi + q * 0.5 * np.pi + u / rc
-            out[i] = (cx + rc * np.cos(ang), cy + rc * np.sin(ang))
-    w = np.full(n, 0.5 * width)
+    rect = 0.5 * np.array([[-lx, -ly], [lx, -ly], [lx, ly], [-lx, ly]])
+    out, _, _ = rounded_polygon(rect, rc, spacing, start=0.5 * np.pi * rc + 0.5 * lx - rc)
+    w = np.full(len(out), 0.5 * width)
     return np.column_stack([out, w, w])
+
+
+def track_widths(rng: np.random.Generator, n: int, width: float, width_range=None) -> tuple[np.ndarray, np.ndarray]:
+    """(w_right, w_left) (n,) [m]: width/2 each side, or with width_range (lo, hi) a smooth
+    random total width in [lo, hi] split unevenly (0.5 +- 0.12) between the sides."""
+    if width_range is None:
+        return np.full(n, 0.5 * width), np.full(n, 0.5 * width)
+    lo_w, hi_w = width_range
+    tot = lo_w + (hi_w - lo_w) * 0.5 * (1.0 + _smooth_noise(rng, n))
+    share = 0.5 + 0.12 * _smooth_noise(rng, n, modes=3)
+    return tot * share, tot * (1.0 - share)
+
+
+def finish_centerline(p: np.ndarray, w_r: np.ndarray, w_l: np.ndarray, spacing: float,
+                      clockwise: bool = False) -> np.ndarray:
+    """Centerline (N, 4) from evenly spaced loop points (CCW) and widths: driven clockwise if
+    asked (sides swapped), started in the middle of the straightest stretch, translated so
+    the start is the origin (like the f1tenth_racetracks files)."""
+    c = np.column_stack([p, w_r, w_l])
+    if clockwise:
+        c = c[::-1][:, [0, 1, 3, 2]]
+    c = np.roll(c, -_start_on_straight(c[:, :2], spacing), axis=0)
+    c[:, :2] -= c[0, :2]
+    return c
 
 
 def generate_track(seed: int, *, length: float = 90.0, width: float = 2.2, varying_width: bool = False,
                    width_range: tuple[float, float] | None = None, shape: str = "random",
                    outer_size=(7.0, 3.0), n_ctrl: int | None = None, radial_jitter: float = 0.45,
                    min_radius: float | None = None, wall_gap: float = 0.3, spacing: float = 0.1,
-                   max_tries: int = 500) -> GeneratedTrack:
-    """A closed CCW track (deterministic for a seed; see the module docstring).
+                   max_tries: int = 500, clockwise: bool = False) -> GeneratedTrack:
+    """A closed track, CCW unless `clockwise` (deterministic for a seed; see the module docstring).
 
     length [m]: target lap length of the centerline (exact for "random"). width [m]: the
     fixed total width, or the mean of width_range with varying_width (default range
@@ -221,15 +280,8 @@ def generate_track(seed: int, *, length: float = 90.0, width: float = 2.2, varyi
         unit_len = PeriodicSpline(ctrl).arc_table(300)[1][-1]
         p = arc_resample(ctrl * (length / unit_len), spacing=spacing, min_points=16,
                          samples_per_segment=300).points
-        if varying_width:
-            tot = lo_w + (hi_w - lo_w) * 0.5 * (1.0 + _smooth_noise(rng, len(p)))
-            share = 0.5 + 0.12 * _smooth_noise(rng, len(p), modes=3)
-            w_r, w_l = tot * share, tot * (1.0 - share)
-        else:
-            w_r = w_l = np.full(len(p), 0.5 * width)
-        j = _start_on_straight(p, spacing)
-        c = np.roll(np.column_stack([p, w_r, w_l]), -j, axis=0)
-        c[:, :2] -= c[0, :2]  # start at the origin, like the f1tenth_racetracks files
+        w_r, w_l = track_widths(rng, len(p), width, (lo_w, hi_w) if varying_width else None)
+        c = finish_centerline(p, w_r, w_l, spacing, clockwise)
         chk = check_track(c, min_radius, wall_gap)
         last = chk
         if chk["ok"]:
@@ -241,14 +293,31 @@ def generate_track(seed: int, *, length: float = 90.0, width: float = 2.2, varyi
 # --------------------------------------------------------------------------- rasterisation and files
 
 
+def fill_polygon(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool mask of the cells whose centre (integer row, col) lies inside the closed
+    polygon with vertices (rows, cols) (even-odd rule; a scanline fill, O(cells + crossings))."""
+    h, w = shape
+    r0, c0 = np.asarray(rows, dtype=np.float64), np.asarray(cols, dtype=np.float64)
+    r1, c1 = np.roll(r0, -1), np.roll(c0, -1)
+    lo, hi = np.minimum(r0, r1), np.maximum(r0, r1)
+    first = np.clip(np.ceil(lo), 0, h).astype(np.int64)  # rows y with lo <= y < hi (half-open)
+    last = np.clip(np.ceil(hi), 0, h).astype(np.int64)
+    count = np.maximum(last - first, 0)
+    edge = np.repeat(np.arange(len(r0)), count)
+    row = first[edge] + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
+    x = c0[edge] + (row - r0[edge]) * (c1[edge] - c0[edge]) / (r1[edge] - r0[edge])
+    col = np.clip(np.floor(x).astype(np.int64) + 1, 0, w)  # first cell centre right of the crossing
+    toggles = np.zeros((h, w + 1), np.int32)
+    np.add.at(toggles, (row, col), 1)
+    return (np.cumsum(toggles[:, :w], axis=1) % 2).astype(bool)
+
+
 def rasterise_track(centerline: np.ndarray, resolution: float = 0.05, margin: float = 0.3):
     """Free-space mask of the corridor between the walls p + n w_right and p - n w_left.
 
     Returns (free (H, W) bool with row 0 = lowest y, origin (x, y, 0) of the lower-left
     cell corner). margin [m]: occupied border around the outer wall.
     """
-    from skimage.draw import polygon
-
     c = np.asarray(centerline, dtype=np.float64)
     p = c[:, :2]
     nrm = right_normals(p)
@@ -259,15 +328,9 @@ def rasterise_track(centerline: np.ndarray, resolution: float = 0.05, margin: fl
     hi = allw.max(axis=0) + margin
     lo = np.floor(lo / resolution) * resolution
     wdt, hgt = (np.ceil((hi - lo) / resolution)).astype(int)
-    inside = []
-    for wall in (right, left):
-        # cell (row, col) centre is at lo + (col + 0.5, row + 0.5) * res
-        cc = (wall[:, 0] - lo[0]) / resolution - 0.5
-        rr = (wall[:, 1] - lo[1]) / resolution - 0.5
-        mask = np.zeros((hgt, wdt), bool)
-        r_i, c_i = polygon(rr, cc, shape=mask.shape)
-        mask[r_i, c_i] = True
-        inside.append(mask)
+    # cell (row, col) centre is at lo + (col + 0.5, row + 0.5) * res
+    inside = [fill_polygon((wall[:, 1] - lo[1]) / resolution - 0.5, (wall[:, 0] - lo[0]) / resolution - 0.5,
+                           (hgt, wdt)) for wall in (right, left)]
     free = inside[0] ^ inside[1]
     return free, (float(lo[0]), float(lo[1]), 0.0)
 

@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 
 from jaxrace.curves import PeriodicSpline, lap_time, resample_closed
+from jaxrace.tracks import cache_root
 from jaxrace.tracks.formats import (
     read_centerline_csv,
     read_raceline_csv,
@@ -170,11 +171,6 @@ def resolve_track(track: str | os.PathLike) -> Path:
 
 
 CACHE_VERSION = 2  # bump when the centerline / raceline algorithms change what they make
-
-
-def cache_root() -> Path:
-    """Root of the on-disk caches: $JAXRACE_CACHE or ~/.cache/jaxrace."""
-    return Path(os.environ.get("JAXRACE_CACHE", Path.home() / ".cache" / "jaxrace"))
 
 
 def _cache_dir(yaml_path: Path, m: OccupancyMap, inputs: Sequence[Path | None] = (),

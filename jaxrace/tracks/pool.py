@@ -1,0 +1,135 @@
+"""Pools of generated tracks for training and held-out evaluation, made in parallel and cached.
+
+A pool track is a (family, seed) of `jaxrace.tracks.families`; its folder DIR/<family>_<seed>/
+holds <name>_map.yaml + .png, <name>_centerline.csv, <name>_raceline.csv (so `load_track` /
+`load_trackset` read it as it is) and track.json (the key: family, seed, generator version;
+the track's parameters and raceline summary). A folder whose track.json matches the key is
+reused; a stale or half-written one is rebuilt. Folders are written under a temporary name
+and renamed into place, so parallel makers never see a partial track.
+
+Seeds: `TRAIN_SEEDS` and `HELDOUT_SEEDS` are disjoint ranges, so a held-out track is never a
+training track of any family.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from . import cache_root
+from .families import FAMILIES, GENERATOR_VERSION, family_track
+
+__all__ = ["HELDOUT_SEEDS", "TRAIN_SEEDS", "cached_track", "make_pool", "pool_specs", "pool_track"]
+
+TRAIN_SEEDS = range(0, 1_000_000)
+HELDOUT_SEEDS = range(1_000_000, 1_100_000)
+
+
+def pool_specs(seeds: Sequence[int], families: Sequence[str] = FAMILIES) -> list[tuple[str, int]]:
+    """(family, seed) of each pool track: track i has seeds[i] and families[i % len(families)]."""
+    families = tuple(families)
+    if not families:
+        raise ValueError("a pool needs at least one family")
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"unknown track families {unknown}; known: {', '.join(FAMILIES)}")
+    return [(families[i % len(families)], int(s)) for i, s in enumerate(seeds)]
+
+
+def _key(family: str, seed: int) -> dict:
+    return {"family": family, "seed": int(seed), "generator_version": GENERATOR_VERSION}
+
+
+def cached_track(out_dir: str | os.PathLike, family: str, seed: int) -> Path | None:
+    """The map yaml of (family, seed) under out_dir if it is there, complete and current."""
+    folder = Path(out_dir) / f"{family}_{int(seed)}"
+    name = folder.name
+    meta, yml = folder / "track.json", folder / f"{name}_map.yaml"
+    if not (meta.is_file() and yml.is_file() and (folder / f"{name}_raceline.csv").is_file()):
+        return None
+    try:
+        info = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return None
+    return yml if info.get("key") == _key(family, seed) else None
+
+
+def pool_track(family: str, seed: int, out_dir: str | os.PathLike, preview: bool = False) -> Path:
+    """Make (or reuse) the track of (family, seed) under out_dir; returns its map yaml path."""
+    from .generator import write_track_files
+
+    root = Path(out_dir)
+    name = f"{family}_{int(seed)}"
+    folder = root / name
+    hit = cached_track(root, family, seed)
+    if hit is not None:
+        return hit
+    tr = family_track(family, seed)
+    tmp = root / f".{name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    s = write_track_files(tmp, name, tr, preview=preview)
+    keep = ("centerline_length_m", "width_min_m", "width_max_m", "min_radius_m", "map_size_px", "attempts",
+            "lap_length_m", "max_curvature", "lap_time_s", "min_wall_clearance_m", "iterations")
+    info = {"key": _key(family, seed), "params": tr.params, **{k: s[k] for k in keep if k in s}}
+    (tmp / "track.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    if folder.exists() and cached_track(root, family, seed) is None:
+        shutil.rmtree(folder, ignore_errors=True)  # stale (older generator) or half-written
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another maker got there first
+        shutil.rmtree(tmp, ignore_errors=True)
+        if cached_track(root, family, seed) is None:
+            raise
+    return folder / f"{name}_map.yaml"
+
+
+def _make_one(args) -> tuple[int, str, float]:
+    i, family, seed, out_dir = args
+    t0 = time.perf_counter()
+    return i, str(pool_track(family, seed, out_dir)), time.perf_counter() - t0
+
+
+def make_pool(seeds: Sequence[int], families: Sequence[str] = FAMILIES, out_dir: str | os.PathLike | None = None,
+              workers: int = 1, progress: bool = False) -> list[Path]:
+    """Make (or reuse) one track per seed, the families in turn (see `pool_specs`), under
+    out_dir (default: the cache, <cache_root>/pool); returns the map yaml paths in seed order.
+
+    workers > 1 makes the missing tracks in that many processes (spawned, so a caller that has
+    JAX running is safe); progress shows a tqdm bar. Deterministic: the same (family, seed)
+    gives byte-identical files whatever the workers.
+    """
+    specs = pool_specs(seeds, families)
+    root = Path(out_dir) if out_dir is not None else cache_root() / "pool"
+    root.mkdir(parents=True, exist_ok=True)
+    paths: list[Path | None] = [None] * len(specs)
+    todo = []
+    for i, (fam, seed) in enumerate(specs):
+        hit = cached_track(root, fam, seed)
+        if hit is not None:
+            paths[i] = hit
+        else:
+            todo.append((i, fam, seed, str(root)))
+    from tqdm.auto import tqdm
+
+    with tqdm(total=len(specs), initial=len(specs) - len(todo), desc="tracks", unit="track",
+              disable=not progress) as bar:
+        if int(workers) <= 1 or len(todo) <= 1:
+            results = map(_make_one, todo)
+            for i, p, _ in results:
+                paths[i] = Path(p)
+                bar.update(1)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx) as ex:
+                for fut in as_completed([ex.submit(_make_one, t) for t in todo]):
+                    i, p, _ = fut.result()
+                    paths[i] = Path(p)
+                    bar.update(1)
+    return [p for p in paths if p is not None]
