@@ -11,6 +11,7 @@ from conftest import make_ring_track
 from jaxrace.env.core import REWARD_TERMS, EnvConfig, RaceEnv
 from jaxrace.env.wrappers import VecEnv
 from jaxrace.observation import layout as OL
+from jaxrace.sim.params import VehicleParams
 from jaxrace.tracks.registry import load_trackset
 
 

@@ -256,11 +256,12 @@ class RaceEnv:
 
     def reset(self, key: jax.Array, params: EnvParams):
         """Start a new episode: (obs (A, 162), state)."""
-        state = self._reset_state(key, params)
-        obs, _ = self._observe(jax.random.fold_in(key, 7), state, params)
+        state = self.reset_state(key, params)
+        obs, _ = self.observe(jax.random.fold_in(key, 7), state, params)
         return obs, state.replace(last_obs=obs)
 
-    def _reset_state(self, key, params: EnvParams) -> EnvState:
+    def reset_state(self, key, params: EnvParams) -> EnvState:
+        """The first state of an episode (no observation; see `reset`)."""
         a = self.num_agents
         ts = params.tracks
         k_tr, k_s, k_gap, k_swap, k_lat, k_head, k_dr = jax.random.split(key, 7)
@@ -350,7 +351,7 @@ class RaceEnv:
         speed = params.speed_min + 0.5 * (safe[:, 1] + 1.0) * (params.speed_max - params.speed_min)
         return jnp.stack([steer, speed], -1), bad.any(-1).sum()
 
-    def _observe(self, key, state: EnvState, params: EnvParams):
+    def observe(self, key, state: EnvState, params: EnvParams):
         """(obs (A, 162), scans (A, B)) of all cars, each seeing the others' boxes."""
         cfg = self.config
         a = self.num_agents
@@ -401,11 +402,11 @@ class RaceEnv:
         done (), info). The thin shell around `step_env`."""
         actions = self.check_actions(actions)
         k_reset, k_obs = jax.random.split(key)
-        fresh = self._reset_state(k_reset, params)
+        fresh = self.reset_state(k_reset, params)
         stepped, rewards, terms, info = self.step_env(state, actions, params)
         was_done = state.done
         new = jax.tree.map(lambda r, s: jnp.where(was_done, r, s), fresh, stepped)
-        obs, scans = self._observe(k_obs, new, params)
+        obs, scans = self.observe(k_obs, new, params)
         rewards = jnp.where(was_done, 0.0, rewards)
         ep_return = new.ep_return + rewards
         done = jnp.where(was_done, False, stepped.done)

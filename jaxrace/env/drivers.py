@@ -9,6 +9,9 @@ Both return normalised actions (..., 2) in [-1, 1] as RaceEnv.step expects them
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -16,7 +19,10 @@ from jaxrace.env.core import EnvParams, EnvState
 from jaxrace.observation import layout as OL
 from jaxrace.observation.builder import line_points_at
 
-__all__ = ["follow_the_gap", "pure_pursuit", "pure_pursuit_steer", "speed_to_action"]
+__all__ = ["SCRIPTED_KINDS", "ScriptedDriver", "follow_the_gap", "parse_driver", "pure_pursuit",
+           "pure_pursuit_steer", "scripted_actions", "speed_to_action"]
+
+SCRIPTED_KINDS = ("pure_pursuit", "follow_the_gap")
 
 
 def speed_to_action(speed, params: EnvParams):
@@ -112,3 +118,52 @@ def follow_the_gap(obs, params: EnvParams, speed_max=2.0, speed_min=0.5, bubble=
     v = speed_min + (speed_max - speed_min) * jnp.clip(ahead / 5.0, 0.0, 1.0) * (
         1.0 - 0.5 * jnp.abs(steer_a))
     return jnp.stack([steer_a, speed_to_action(v, params)], -1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScriptedDriver:
+    """A scripted driver by name: pure pursuit of the raceline at `speed` (m/s) with `lookahead`
+    (m) and a lateral `offset` (m, left +), or follow-the-gap up to `speed`."""
+
+    kind: str
+    speed: float = 1.5
+    lookahead: float = 0.6
+    offset: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in SCRIPTED_KINDS:
+            raise ValueError(f"unknown driver {self.kind!r}; choose from {SCRIPTED_KINDS}")
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"driver speed must be a positive number (m/s), got {self.speed}")
+        if not (math.isfinite(self.lookahead) and self.lookahead > 0):
+            raise ValueError(f"lookahead must be > 0 m, got {self.lookahead}")
+        if not math.isfinite(self.offset):
+            raise ValueError(f"offset must be finite (m), got {self.offset}")
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind}:{self.speed:g}"
+
+
+def parse_driver(spec: str) -> ScriptedDriver:
+    """"pure_pursuit[:SPEED[:OFFSET]]" or "follow_the_gap[:SPEED]" (m/s, m) -> ScriptedDriver."""
+    kind, *rest = str(spec).strip().split(":")
+    if kind not in SCRIPTED_KINDS or len(rest) > (2 if kind == "pure_pursuit" else 1):
+        raise ValueError(f"bad driver {spec!r}: use 'pure_pursuit:SPEED[:OFFSET]' or "
+                         "'follow_the_gap:SPEED' (SPEED in m/s, OFFSET in m)")
+    try:
+        nums = [float(x) for x in rest]
+    except ValueError:
+        raise ValueError(f"bad number in driver {spec!r} (e.g. 'pure_pursuit:1.5')") from None
+    speed = nums[0] if nums else 1.5
+    offset = nums[1] if len(nums) > 1 else 0.0
+    return ScriptedDriver(kind, speed, offset=offset)
+
+
+def scripted_actions(driver: ScriptedDriver, state: EnvState, obs, params: EnvParams, speed=None):
+    """Actions (A, 2) of `driver` for every car of one env (obs: (A, 162), the cars' last
+    observations). `speed` (scalar or (A,), m/s) overrides driver.speed, e.g. from a param leaf."""
+    v = driver.speed if speed is None else speed
+    if driver.kind == "pure_pursuit":
+        return pure_pursuit(state, params, driver.lookahead, v, driver.offset)
+    return follow_the_gap(obs, params, speed_max=v, speed_min=jnp.minimum(0.5, v))
