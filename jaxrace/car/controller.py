@@ -294,6 +294,10 @@ class CarController:
         """The final zero-speed command (publish it before the node exits)."""
         return self._stop(float(now), "shutdown")
 
+    def stop(self, now: float, reason: str) -> Command:
+        """A zero-speed command for a reason of the caller's (e.g. a message it cannot read)."""
+        return self._stop(float(now), str(reason))
+
     def after_command(self) -> None:
         """Run the deferred opponent estimator on the last cycle's scan (call right after
         publishing its command; with ``defer_estimator`` off there is nothing to do)."""
