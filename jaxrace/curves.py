@@ -18,6 +18,7 @@ __all__ = [
     "PeriodicSpline",
     "arc_resample",
     "curvature",
+    "curvature_from_derivatives",
     "lap_time",
     "loop_length",
     "resample_closed",
@@ -131,6 +132,13 @@ def _segments_meet(p1, p2, q1, q2) -> np.ndarray:
     return general | overlap
 
 
+def curvature_from_derivatives(d1, d2) -> np.ndarray:
+    """Signed curvature (x'y'' - y'x'') / |r'|^3 (1/m, > 0 left) from first and second
+    derivatives (K, 2) of a curve in any parameter."""
+    d1, d2 = np.asarray(d1, dtype=np.float64), np.asarray(d2, dtype=np.float64)
+    return (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.hypot(d1[:, 0], d1[:, 1]) ** 3, 1e-300)
+
+
 # ----------------------------------------------------------------------------- periodic spline
 
 
@@ -200,9 +208,7 @@ class PeriodicSpline:
 
     def curvature(self, x) -> np.ndarray:
         """Curvature (x'y'' - y'x'') / |r'|^3 (1/m, > 0 left) at parameters x."""
-        d1, d2 = self(x, 1), self(x, 2)
-        return (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(
-            np.hypot(d1[:, 0], d1[:, 1]) ** 3, 1e-300)
+        return curvature_from_derivatives(self(x, 1), self(x, 2))
 
     def right_normals(self, x) -> np.ndarray:
         """Unit normals (K, 2) to the right of the direction of travel at parameters x."""
@@ -372,8 +378,7 @@ def curvature(xy, method: str = "spline", knots="chord") -> np.ndarray:
     if method == "diff":
         p = np.asarray(xy, dtype=np.float64)
         d1 = 0.5 * (np.roll(p, -1, axis=0) - np.roll(p, 1, axis=0))
-        d2 = np.roll(p, -1, axis=0) - 2.0 * p + np.roll(p, 1, axis=0)
-        return (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.hypot(d1[:, 0], d1[:, 1]) ** 3
+        return curvature_from_derivatives(d1, np.roll(p, -1, axis=0) - 2.0 * p + np.roll(p, 1, axis=0))
     if method != "spline":
         raise ValueError(f"method must be 'spline' or 'diff', got {method!r}")
     spl = _knot_spline(xy, knots)

@@ -1,4 +1,4 @@
-"""Minimum-curvature raceline and speed profile (jaxrace.raceline, scripts/make_raceline.py)."""
+"""Minimum-curvature raceline and speed profile (jaxrace.tracks.raceline, jaxrace-raceline)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Generated tracks (jaxrace.trackgen, scripts/make_track.py) and the shipped tracks/ set."""
+"""Generated tracks (jaxrace.tracks.generator, jaxrace-track) and the shipped tracks in jaxrace/tracks/data."""
 
 from __future__ import annotations
 

@@ -1,8 +1,13 @@
-"""Generated closed racing tracks: shape, constraints, map rasterisation, track files.
+"""Generated closed racing tracks: shapes, constraints, map rasterisation, track files.
 
-A random track is a periodic cubic spline through control points at increasing angles
-around the origin with random radii (a star-shaped loop, so it never crosses itself),
-scaled to the target length. A candidate is kept when
+Shapes:
+- random (`generate_track`): a periodic cubic spline through control points at increasing
+  angles around the origin with random radii (a star-shaped loop, so it never crosses
+  itself), scaled to the target length.
+- `rounded_polygon`: straights and circular arcs, a polygon with filleted corners (stadiums
+  and rounded rectangles via `stadium_centerline`; the families of `jaxrace.tracks.families`
+  build hairpins, chicanes and long straights from it).
+A candidate is kept when (`check_track`)
 - its curvature radius is >= min_radius everywhere (default: 1.5 x the car's turning
   radius wheelbase / tan(max_steer) = 0.93 m, and >= the widest half-width + 0.3 m so the
   inner wall does not fold),
@@ -10,12 +15,12 @@ scaled to the target length. A candidate is kept when
   loop than pi/2 x the needed gap must be at least w_i + w_j + wall_gap apart (w the
   larger half-width at each point), so neither the track nor its walls overlap.
 Otherwise the next candidate of the same random stream is drawn (deterministic per seed).
-"stadium" gives a rounded rectangle of a given outer size (a lab corridor loop).
 
-Widths: fixed (w/2 each side) or, with varying_width, a smooth random total width in
-width_range split unevenly between the sides. Maps are white (free) track on black at
-0.05 m/px with a small margin, in the ROS map_server format that `jaxrace.maps` loads.
-All lengths are in metres, curvature in 1/m.
+Widths (`track_widths`): fixed (w/2 each side) or a smooth random total width in a range
+split unevenly between the sides. Tracks run counter-clockwise unless made clockwise, and
+start at the origin in the middle of their straightest stretch. Maps are white (free) track
+on black at 0.05 m/px with a small margin (a scanline polygon fill of the walls), in the ROS
+map_server format that `jaxrace.tracks.maps` loads. All lengths are in metres, curvature in 1/m.
 """
 
 from __future__ import annotations

@@ -36,7 +36,14 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from jaxrace.curves import PeriodicSpline, arc_resample, lap_time, right_normals, self_intersection
+from jaxrace.curves import (
+    PeriodicSpline,
+    arc_resample,
+    curvature_from_derivatives,
+    lap_time,
+    right_normals,
+    self_intersection,
+)
 from jaxrace.vehicle import CAR_WIDTH
 
 __all__ = [
@@ -437,7 +444,7 @@ def _curvature_terms(p, k1, k2):
     d2 = k2 @ p
     q = d1[:, 0] ** 2 + d1[:, 1] ** 2
     q15 = q**1.5
-    kap = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / q15
+    kap = curvature_from_derivatives(d1, d2)
     ga = d2[:, 1] / q15 - 3.0 * kap * d1[:, 0] / q
     gb = -d2[:, 0] / q15 - 3.0 * kap * d1[:, 1] / q
     return kap, (ga, gb, -d1[:, 1] / q15, d1[:, 0] / q15)
