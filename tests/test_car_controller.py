@@ -254,6 +254,30 @@ def test_deferred_estimator_runs_after_the_command(policy):
     assert not ctl.opponent_ok
 
 
+def test_estimator_failure_means_no_opponent_not_a_crash(policy):
+    log = Log()
+    est = ScriptedEstimator(lambda t: _on_circle(0.4, t=t), lambda t: t < 0.05 or t > 0.1)
+    update = est.update
+
+    def flaky(t, *a, **kw):
+        if 0.05 <= t <= 0.1:
+            raise np.linalg.LinAlgError("Matrix is not positive definite")
+        return update(t, *a, **kw)
+
+    est.update = flaky
+    ctl = CarController(policy, ControllerConfig(opponent="estimator", defer_estimator=False),
+                        estimator=est, log=log)
+    seen = []
+    for k in range(8):
+        t = 0.025 * k
+        odom = _on_circle(0.0, t=t)
+        ctl.on_pose(odom)
+        assert ctl.on_scan(_scan(odom)).reason is None  # the car keeps driving
+        seen.append(ctl.opponent_ok)
+    assert seen == [True, True, False, False, False, True, True, True]
+    assert ctl.n_estimator_failures == 3 and "estimator failed" in log[0]
+
+
 def test_late_camera_detections_are_dropped(policy):
     est = ScriptedEstimator(lambda t: _on_circle(0.4, t=t), lambda t: True)
     ctl = CarController(policy, ControllerConfig(opponent="estimator", defer_estimator=False),

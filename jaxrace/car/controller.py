@@ -230,6 +230,7 @@ class CarController:
         self.opponent_state = None  # (pose (3,), body velocity (3,)) while ok
         self.n_late_detections = 0
         self.n_bad_detections = 0
+        self.n_estimator_failures = 0
         self.last_command: Command | None = None
         self.driver.reset()
         if self.estimator is not None:
@@ -389,6 +390,19 @@ class CarController:
         return out, np.asarray(vel, float)
 
     def _estimate(self, scan: LaserScan, ego_pose, ego_vel, truth):
+        """The estimator on the queued camera frames and this scan: (pose, body velocity)
+        while its track is trustworthy, else None. An estimator failure (e.g. a covariance
+        gone bad) is logged and resets the track: the car drives on with no opponent."""
+        try:
+            return self._estimate_unguarded(scan, ego_pose, ego_vel, truth)
+        except Exception as e:  # the estimator's numerics, not the car's safety
+            self.n_estimator_failures += 1
+            self.log(f"opponent estimator failed ({e!r}); track reset, no opponent")
+            self.estimator.reset()
+            self._t_est = max(self._t_est, scan.stamp)
+            return None
+
+    def _estimate_unguarded(self, scan: LaserScan, ego_pose, ego_vel, truth):
         est = self.estimator
         t = scan.stamp
         pending = sorted(self._detections, key=lambda d: d.stamp)
