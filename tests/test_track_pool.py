@@ -142,3 +142,24 @@ def test_track_cli_pool(tmp_path, capsys):
     assert cli.main(["--pool", "2", "--family", "spiral", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("jaxrace-track: error: unknown track families")
+
+
+def test_pool_track_takes_the_next_shape_when_no_raceline_fits(tmp_path, monkeypatch):
+    import jaxrace.tracks.generator as gen
+    from jaxrace.tracks.formats import read_centerline_csv
+    from jaxrace.tracks.raceline import RacelineError
+
+    real, calls = gen.write_track_files, []
+
+    def flaky(*a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RacelineError("no line fits")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(gen, "write_track_files", flaky)
+    y = pool_track("lab", 5, tmp_path)
+    assert json.loads((y.parent / "track.json").read_text())["params"]["skipped"] == 1
+    c = read_centerline_csv(y.parent / "lab_5_centerline.csv")
+    assert np.allclose(c, family_track("lab", 5, skip=1).centerline, atol=1e-6)
+    assert not np.allclose(c[:10], family_track("lab", 5).centerline[:10], atol=1e-6)

@@ -183,10 +183,12 @@ _BUILDERS = {"blob": _blob, "long_straights": _long_straights, "hairpin": _hairp
              "lab": _lab}
 
 
-def family_track(family: str, seed: int, *, spacing: float = 0.1, max_draws: int = 60) -> GeneratedTrack:
+def family_track(family: str, seed: int, *, spacing: float = 0.1, max_draws: int = 60,
+                 skip: int = 0) -> GeneratedTrack:
     """The track of a (family, seed): deterministic, within the family's width and length
-    limits (`FAMILY_LIMITS`) and passing `check_track`. Raises TrackGenError for an unknown
-    family or when max_draws draws all fail."""
+    limits (`FAMILY_LIMITS`) and passing `check_track`; `skip` passes over that many valid
+    tracks of the stream first (the next choice when a later step, e.g. the raceline, fails).
+    Raises TrackGenError for an unknown family or when max_draws draws all fail."""
     if family not in _BUILDERS:
         raise TrackGenError(f"unknown track family {family!r}; known: {', '.join(FAMILIES)}")
     (w_lo, w_hi), (l_lo, l_hi) = FAMILY_LIMITS[family]
@@ -206,6 +208,9 @@ def family_track(family: str, seed: int, *, spacing: float = 0.1, max_draws: int
             last = f"length {chk['length_m']:.1f} m outside {l_lo}-{l_hi} m"
         elif tot.min() < w_lo - 1e-9 or tot.max() > w_hi + 1e-9:
             last = f"width {tot.min():.2f}-{tot.max():.2f} m outside {w_lo}-{w_hi} m"
+        elif skip > 0:
+            skip -= 1
+            last = "skipped"
         else:
             params = {"family": family, "seed": int(seed), "generator_version": GENERATOR_VERSION,
                       "spacing": float(spacing), "wall_gap": WALL_GAP, "min_radius": float(r_min),

@@ -1,6 +1,7 @@
 """Pools of generated tracks for training and held-out evaluation, made in parallel and cached.
 
-A pool track is a (family, seed) of `jaxrace.tracks.families`; its folder DIR/<family>_<seed>/
+A pool track is a (family, seed) of `jaxrace.tracks.families` (or, where no raceline fits that
+shape, the next valid shape of its stream); its folder DIR/<family>_<seed>/
 holds <name>_map.yaml + .png, <name>_centerline.csv, <name>_raceline.csv (so `load_track` /
 `load_trackset` read it as it is) and track.json (the key: family, seed, generator version;
 the track's parameters and raceline summary). A folder whose track.json matches the key is
@@ -27,6 +28,7 @@ __all__ = ["HELDOUT_SEEDS", "TRAIN_SEEDS", "cached_track", "make_pool", "pool_sp
 
 TRAIN_SEEDS = range(0, 1_000_000)
 HELDOUT_SEEDS = range(1_000_000, 1_100_000)
+_RACELINE_TRIES = 3
 
 
 def pool_specs(seeds: Sequence[int], families: Sequence[str] = FAMILIES) -> list[tuple[str, int]]:
@@ -68,13 +70,23 @@ def pool_track(family: str, seed: int, out_dir: str | os.PathLike, preview: bool
     hit = cached_track(root, family, seed)
     if hit is not None:
         return hit
-    tr = family_track(family, seed)
+    from .raceline import RacelineError
+
     tmp = root / f".{name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    s = write_track_files(tmp, name, tr, preview=preview)
+    for skip in range(_RACELINE_TRIES):
+        tr = family_track(family, seed, skip=skip)
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            s = write_track_files(tmp, name, tr, preview=preview)
+            break
+        except RacelineError:  # no raceline on this shape: the stream's next track
+            if skip == _RACELINE_TRIES - 1:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
     keep = ("centerline_length_m", "width_min_m", "width_max_m", "min_radius_m", "map_size_px", "attempts",
             "lap_length_m", "max_curvature", "lap_time_s", "min_wall_clearance_m", "iterations")
-    info = {"key": _key(family, seed), "params": tr.params, **{k: s[k] for k in keep if k in s}}
+    info = {"key": _key(family, seed), "params": {**tr.params, "skipped": skip},
+            **{k: s[k] for k in keep if k in s}}
     (tmp / "track.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     if folder.exists() and cached_track(root, family, seed) is None:
         shutil.rmtree(folder, ignore_errors=True)  # stale (older generator) or half-written
