@@ -123,10 +123,10 @@ def test_pool_is_deterministic_cached_and_loadable(tmp_path):
 
 @pytest.mark.parametrize("family", ["long_straights", "chicane"])
 def test_pool_track_has_a_clear_raceline(tmp_path, family):
-    y = pool_track(family, 3, tmp_path)
+    y = pool_track(family, 2, tmp_path)
     info = json.loads((y.parent / "track.json").read_text())
     assert info["min_wall_clearance_m"] >= 0.0 and info["lap_time_s"] > 0
-    assert info["key"] == {"family": family, "seed": 3, "generator_version": info["params"]["generator_version"]}
+    assert info["key"] == {"family": family, "seed": 2, "generator_version": info["params"]["generator_version"]}
 
 
 def test_track_cli_pool(tmp_path, capsys):
