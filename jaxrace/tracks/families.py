@@ -12,7 +12,7 @@ again from the same stream, so a (family, seed) always gives the same track.
 - "chicane": a rounded rectangle whose straights carry 0-2 smooth lateral jinks each (out and
   back by 1-2.5 track widths, at least 1 m), 40-200 m.
 - "lab": rounded rectangles and stadiums whose outer wall fits a 6 x 4 m room, 0.8-1.2 m
-  wide (constant: the room bounds the outer wall), about 11-17 m.
+  wide (constant: the room bounds the outer wall), 10-15 m (the room bounds the length too).
 
 Widths are constant or (half the draws, lab excepted) vary smoothly along the lap within
 0.8-3.0 m; half the tracks are driven clockwise. Lengths in m.
@@ -167,7 +167,7 @@ def _chicane(rng, spacing):
 
 def _lab(rng, spacing):
     width = float(rng.uniform(0.8, 1.2))
-    outer = (float(rng.uniform(4.4, LAB_ROOM[0])), float(rng.uniform(2.8, LAB_ROOM[1])))
+    outer = (float(rng.uniform(4.8, LAB_ROOM[0])), float(rng.uniform(3.0, LAB_ROOM[1])))
     half_short = 0.5 * (min(outer) - width)
     r_min = turning_radius() * 1.02
     stadium = bool(rng.uniform() < 0.5)
