@@ -10,7 +10,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -225,14 +224,15 @@ def test_bundle_refuses_modules_the_car_cannot_run(tmp_path):
         B._Module("jaxrace.car.x", f, tmp_path)
 
 
-def test_export_cli_writes_a_bundle(tmp_path, ring_yaml):
+def test_export_cli_writes_a_bundle(tmp_path, ring_yaml, capsys):
     """jaxrace-export ... --bundle DIR: the policy file and the runtime in one folder."""
     pytest.importorskip("jax")
-    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-m", "jaxrace.cli.export", "--random-init", "--track",
-                        str(ring_yaml), "--hidden", "16,16", "--bundle", str(tmp_path / "b"),
-                        "--no-verify"], capture_output=True, text=True, env=env, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert (tmp_path / "b" / "policy.npz").is_file()
+    from jaxrace.cli.export import main
+
+    rc = main(["--random-init", "--track", str(ring_yaml), "--hidden", "16,16", "--bundle",
+               str(tmp_path / "b"), "--no-verify"])
+    assert rc == 0 and "car bundle" in capsys.readouterr().out
     assert (tmp_path / "b" / BUNDLE_NAME / "__init__.py").is_file()
     Policy.load(tmp_path / "b" / "policy.npz")
+    with pytest.raises(SystemExit):
+        main(["--random-init", "--track", str(ring_yaml)])  # neither --out nor --bundle
