@@ -241,18 +241,27 @@ def _solve_cyclic(lo, diag, up, rhs):
 
 
 def _thomas(lo, diag, up, rhs):
+    """Tridiagonal solve, one column of rhs at a time on Python floats (~10x faster than
+    numpy row indexing for the few columns used here)."""
     m = len(diag)
-    c = np.zeros(m)
-    d = np.zeros_like(rhs, dtype=np.float64)
-    c[0] = up[0] / diag[0]
-    d[0] = rhs[0] / diag[0]
+    lo_l, dg_l, up_l = lo.tolist(), diag.tolist(), up.tolist()
+    c = [0.0] * m
+    c[0] = up_l[0] / dg_l[0]
+    den = [dg_l[0]] + [0.0] * (m - 1)
     for i in range(1, m):
-        den = diag[i] - lo[i] * c[i - 1]
-        c[i] = up[i] / den
-        d[i] = (rhs[i] - lo[i] * d[i - 1]) / den
-    for i in range(m - 2, -1, -1):
-        d[i] -= c[i] * d[i + 1]
-    return d
+        den[i] = dg_l[i] - lo_l[i] * c[i - 1]
+        c[i] = up_l[i] / den[i]
+    out = np.empty((m, rhs.shape[1]), dtype=np.float64)
+    for k in range(rhs.shape[1]):
+        r = rhs[:, k].tolist()
+        d = [0.0] * m
+        d[0] = r[0] / dg_l[0]
+        for i in range(1, m):
+            d[i] = (r[i] - lo_l[i] * d[i - 1]) / den[i]
+        for i in range(m - 2, -1, -1):
+            d[i] -= c[i] * d[i + 1]
+        out[:, k] = d
+    return out
 
 
 # ----------------------------------------------------------------------------- resampling
