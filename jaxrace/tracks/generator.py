@@ -35,7 +35,6 @@ from jaxrace.vehicle import CAR_WIDTH, WHEELBASE
 
 __all__ = [
     "MAX_STEER",
-    "WHEELBASE",
     "GeneratedTrack",
     "TrackGenError",
     "check_track",
