@@ -56,9 +56,11 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from jaxrace.env import drivers
-    from jaxrace.env.core import EnvConfig, RaceEnv
+    from jaxrace.env.core import RaceEnv
     from jaxrace.tracks.registry import load_trackset
+    from jaxrace.train.config import Config
     from jaxrace.train.export import flax_params_from_policy, jax_reference_policy
+    from jaxrace.train.policy import env_config
 
     pol = Policy.load(args.policy)
     track = args.track or pol.track
@@ -72,10 +74,8 @@ def main(argv=None) -> int:
         print(f"note: {track} is not the policy's training raceline; building observations "
               "on the env's line of this track")
     two = args.opponent == "pursuit"
-    em = pol.meta.get("env", {})
-    kw = {k: em[k] for k in ("substeps", "lidar_iterations", "lidar_refine_iterations")
-          if k in em}
-    env = RaceEnv(EnvConfig(num_agents=2 if two else 1, scan_mode="full", **kw))
+    env = RaceEnv(env_config(Config.from_dict(pol.meta["config"]),
+                             num_agents=2 if two else 1, scan_mode="full"))
     params = env.default_params(ts, max_time=args.time, steer_max=pol.steer_max,
                                 speed_min=pol.speed_min, speed_max=pol.speed_max,
                                 start_gap=(args.start_gap, args.start_gap), start_swap_prob=0.0)
