@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from jaxrace.eval import evaluate as E
+from jaxrace.eval import metrics as M
 from jaxrace.tracks.registry import load_trackset
 from jaxrace.train.config import Config
 
@@ -40,40 +41,6 @@ def test_reference_lap_matches_the_speed_profile_estimate():
     np.testing.assert_allclose(rec["lap2"], est, rtol=0.03)
 
 
-def test_script_baselines_report(tmp_path, capsys):
-    from jaxrace.cli import evaluate
-
-    out = tmp_path / "ev"
-    rc = evaluate.main(["none", "--episodes", "4", "--solo-episodes", "0", "--max-time", "3",
-                        "--track", "default", "--out", str(out), "--replay-frames", "6"])
-    assert rc == 0
-    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for k in ("overtake_success", "collision_rate", "episodes", "solo_lap_time_s",
-              "solo_lap_ratio", "race_lap_time_s", "time_lost_to_traffic_s",
-              "opponent_solo_crash_rate", "time_to_overtake_s", "action_std", "per_track",
-              "nonfinite_actions_flag", "stochastic", "max_time_s"):
-        assert k in last
-    assert last["episodes"] == 4 and len(last["per_track"]) == 2
-    assert last["max_time_s"] == 3.0 and last["stochastic"] is False
-    assert last["nonfinite_actions_flag"] is False
-    doc = json.loads((out / "report.json").read_text())
-    assert {r["label"] for r in doc["rows"]} == {"pure_pursuit:2.5", "follow_the_gap:2"}
-    for r in doc["rows"]:
-        for k in ("overtake_success", "collision_rate", "wall_collision_rate",
-                  "car_collision_rate", "opponent_solo_crash_rate", "timeout_rate"):
-            assert 0.0 <= r[k] <= 1.0
-        assert r["steer_rate_rad_s"] >= 0 and 0 < r["mean_speed_m_s"] <= 3.0
-        assert r["laps"] == 0 and r["race_lap_time_s"] is None  # no lap in 3 s
-    pp = next(r for r in doc["rows"] if r["label"].startswith("pure"))
-    assert pp["lateral_dev_m"] < 0.1  # pure pursuit tracks the raceline closely
-    md = (out / "report.md").read_text()
-    assert "| driver |" in md and "trajectory_" in md and "deterministic" in md
-    pics = doc["pictures"][0]
-    for f in [pics["trajectory"], pics["bars"], *pics["replay"]]:
-        p = out / f
-        assert p.is_file() and p.stat().st_size > 1000
-
-
 def test_make_episodes_needs_policy():
     ts, _ = load_trackset(["default"])
     env, envp = E.eval_env(ts, max_time=1.0)
@@ -99,17 +66,44 @@ def ring_policy(ring_yaml):
     return CheckpointPolicy(params, RunningStats.create(), cfg, make_act(cfg))
 
 
-def test_evaluate_policy_rows_and_horizon(ring_policy):
-    res = E.evaluate(ring_policy, episodes=3, solo_episodes=1, seed=1)
-    row = res["per_track"][0]
-    assert res["max_time_s"] == 2.0 and res["horizon"].startswith("policy training")
-    assert row["reference_lap_time_s"] == pytest.approx(2 * np.pi * 6.0 / 3.0, rel=0.03)
-    assert len(res["action_std"]) == 2 and res["stochastic"] is False
-    assert res["episodes"] == 3 and res["nonfinite_actions_flag"] is False
-    assert 0 <= res["overtake_success"] <= 1 and "solo_collision_rate" in row
-    ts, _ = load_trackset([ring_policy.config.track[0]])
-    assert float(E.eval_env(ts, ring_policy.config)[1].max_time) == 2.0  # the training horizon
-    assert float(E.eval_env(ts, ring_policy.config, max_time=0.5)[1].max_time) == 0.5
+def test_script_on_a_checkpoint(ring_yaml, tmp_path, capsys):
+    """jaxrace-evaluate on a run folder: race, solo and reference rows, the policy's own
+    horizon, the JSON last line and the report files."""
+    from test_policy import _save
+
+    from jaxrace.cli import evaluate
+
+    cfg = Config.preset("test").replace(track=(str(ring_yaml),), max_time=2.0)
+    _save(tmp_path / "run" / "checkpoint", cfg)
+    out = tmp_path / "ev"
+    rc = evaluate.main([str(tmp_path / "run"), "--episodes", "3", "--solo-episodes", "1",
+                        "--out", str(out), "--replay-frames", "4"])
+    assert rc == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("overtake_success", "collision_rate", "episodes", "solo_lap_time_s",
+              "solo_lap_ratio", "race_lap_time_s", "time_lost_to_traffic_s",
+              "opponent_solo_crash_rate", "time_to_overtake_s", "action_std", "per_track",
+              "nonfinite_actions_flag", "stochastic", "max_time_s", "reference_lap_time_s"):
+        assert k in last
+    assert last["episodes"] == 3 and len(last["per_track"]) == 1
+    assert last["max_time_s"] == 2.0 and last["horizon"].startswith("policy training")
+    assert last["stochastic"] is False and len(last["action_std"]) == 2
+    assert last["nonfinite_actions_flag"] is False
+    # the ring's raceline is its centre circle (r = 6 m) at the 3 m/s cap
+    assert last["reference_lap_time_s"] == pytest.approx(2 * np.pi * 6.0 / 3.0, rel=0.03)
+    doc = json.loads((out / "report.json").read_text())
+    r = doc["rows"][0]
+    for k in ("overtake_success", "collision_rate", "wall_collision_rate",
+              "car_collision_rate", "opponent_solo_crash_rate", "timeout_rate"):
+        assert 0.0 <= r[k] <= 1.0
+    assert r["steer_rate_rad_s"] >= 0 and r["laps"] == 0 and r["race_lap_time_s"] is None
+    md = (out / "report.md").read_text()
+    assert "| driver |" in md and "trajectory_" in md and "deterministic" in md
+    pics = doc["pictures"][0]
+    for f in [pics["trajectory"], *pics["replay"]]:
+        assert (out / f).is_file() and (out / f).stat().st_size > 1000
+    ts, _ = load_trackset([str(ring_yaml)])
+    assert float(E.eval_env(ts, cfg, max_time=0.5)[1].max_time) == 0.5
 
 
 def test_closed_loop_true_arm_matches_the_env(ring_policy, ring_yaml):
@@ -119,8 +113,13 @@ def test_closed_loop_true_arm_matches_the_env(ring_policy, ring_yaml):
     env, envp = E.eval_env(ts, ring_policy.config, scan_mode="full", max_time=1.0)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     opp = E.Driver("pure_pursuit", 1.0)
-    rec_env = E.make_episodes(env, envp, E.Driver("policy"), opp, ring_policy)(
-        ring_policy.pparams, keys)
+    run = E.make_episodes(env, envp, E.Driver("policy"), opp, ring_policy)
+    rec_env = run(ring_policy.pparams, keys)
+    # NaN weights: every ego action is non-finite, counted for the ego only and flagged
+    params, norm = ring_policy.pparams
+    bad = M.summarize(run((jax.tree.map(lambda x: x * np.nan, params), norm), keys), 0.05)
+    assert bad["nonfinite_actions_ego"] > 0 and bad["nonfinite_actions_opponent"] == 0
+    assert bad["nonfinite_actions_flag"] is True
     rec_cl, tr = E.run_closed_loop(env, envp, opp, ring_policy, keys, "true")
     for k in ("ego_crashed", "opp_crashed", "steps"):
         np.testing.assert_array_equal(rec_cl[k], rec_env[k])

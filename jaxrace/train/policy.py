@@ -43,6 +43,7 @@ __all__ = [
     "load_policy",
     "make_act",
     "make_network",
+    "normalize",
     "resolve_checkpoint",
 ]
 
@@ -83,11 +84,15 @@ def make_network(cfg: Config) -> ActorCritic:
                        init_log_std=float(cfg.init_log_std))
 
 
+def normalize(cfg: Config, obs_norm: RunningStats, obs):
+    """The network input of raw observations: normalised and clipped when Config.norm_obs."""
+    return obs_norm.normalize(obs, cfg.obs_clip) if cfg.norm_obs else obs
+
+
 def distribution(cfg: Config, params, obs_norm: RunningStats, obs, net: ActorCritic | None = None):
     """(action distribution, value) of raw observations (..., 162) under Config `cfg`."""
     net = make_network(cfg) if net is None else net
-    x = obs_norm.normalize(obs, cfg.obs_clip) if cfg.norm_obs else obs
-    mean_pre, log_std, value = net.apply(params, x)
+    mean_pre, log_std, value = net.apply(params, normalize(cfg, obs_norm, obs))
     return make_dist(cfg.action_dist, mean_pre, log_std), value
 
 

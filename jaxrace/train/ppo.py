@@ -75,6 +75,7 @@ from jaxrace.train.policy import (
     env_config,
     env_param_kwargs,
     make_network,
+    normalize,
 )
 
 __all__ = [
@@ -261,9 +262,7 @@ class PPO:
         return jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
 
     def normalize(self, stats: RunningStats, obs):
-        if not self.cfg.norm_obs:
-            return obs
-        return stats.normalize(obs, self.cfg.obs_clip)
+        return normalize(self.cfg, stats, obs)
 
     def policy(self, params, stats, obs):
         """(distribution, value) for raw obs (..., 162): `jaxrace.train.policy.distribution`."""
