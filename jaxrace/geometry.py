@@ -32,14 +32,13 @@ def wrap_angle_2pi(a):
 
 
 def _xp(xp, *arrays):
-    """numpy unless ``xp`` is given or any input is a JAX array/tracer."""
+    """numpy unless ``xp`` is given or an input is a non-numpy array (a JAX array or tracer:
+    its own namespace, through the array API's ``__array_namespace__``)."""
     if xp is not None:
         return xp
     for a in arrays:
-        if type(a).__module__.startswith(("jax", "jaxlib")):
-            import jax.numpy as jnp
-
-            return jnp
+        if not isinstance(a, np.ndarray) and hasattr(a, "__array_namespace__"):
+            return a.__array_namespace__()
     return np
 
 

@@ -3,8 +3,9 @@
 Each timed call is one jitted lax.scan of `repeats` VecEnv steps with random actions drawn in
 the scan; compile time is measured apart. The last line printed is one JSON object
 {"device": str, "results": [{"mode", "num_envs", "env_steps_per_s", "compile_s"}, ...]}.
-Modes: "obs" (the 108 observed beams), "full" (all 1080), both with the default converged
-LiDAR marching, and the baseline "obs_plain16" (16 plain steps per beam, the obs mode's budget
+Modes: "obs" (the 108 observed beams), "full" (all 1080), both with the fixed-budget JAX
+marcher; "obs_native", "full_native" the same with the native CPU LiDAR kernel; and the baseline
+"obs_plain16" (16 plain steps per beam, the obs mode's budget
 before it marched to convergence: faster, but reads long grazing beams short).
 
     python scripts/bench_env.py --json [--track default] [--sizes 1,64,1024,4096]
@@ -23,7 +24,9 @@ from jaxrace.env.core import EnvConfig, RaceEnv
 from jaxrace.env.wrappers import VecEnv
 from jaxrace.tracks.registry import load_trackset
 
-BASELINES = {"obs_plain16": ("obs", {"lidar_iterations": 16, "lidar_refine_iterations": 0})}
+BASELINES = {"obs_plain16": ("obs", {"lidar_iterations": 16, "lidar_refine_iterations": 0}),
+             "obs_native": ("obs", {"lidar_backend": "native"}),
+             "full_native": ("full", {"lidar_backend": "native"})}
 
 
 def bench(mode: str, n: int, ts, min_time: float, iterations: int | None):
@@ -66,7 +69,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--track", default="default")
     ap.add_argument("--sizes", default="1,64,1024,4096")
-    ap.add_argument("--modes", default="obs,full,obs_plain16")
+    ap.add_argument("--modes", default="obs,full,obs_native,full_native,obs_plain16")
     ap.add_argument("--min-time", type=float, default=3.0)
     ap.add_argument("--iterations", type=int, default=None, help="LiDAR marching budget")
     ap.add_argument("--json", action="store_true", help="print only the JSON line")

@@ -4,7 +4,9 @@ Compile time is measured apart from run time. Each timed call runs `repeats` sca
 N cars inside one jitted lax.scan, over poses drawn on the track's free space, so the figures are
 device throughput, not Python dispatch. The last line printed is one JSON object:
 {"device": str, "results": [{"what", "beams", "num_envs", "per_s", "compile_s", ...}, ...]}.
-A naive fixed 24-step sphere trace is measured in the same run as the baseline.
+Measured in the same run: the previous default (the fixed-budget JAX marcher, "scan"), the native
+CPU kernel ("scan_native"), and the baselines naive 24 and plain 48 steps; each row counts the
+rays its marcher left running ("unfinished_rays", short ranges) on one batch.
 
     python scripts/bench_sim.py --json [--track default] [--sizes 1,64,1024,4096]
 """
@@ -58,6 +60,14 @@ def bench_scan(ts, poses, spec, repeats, min_time):
     return c, poses.shape[0] * poses.shape[1] / dt
 
 
+def count_unfinished(ts, poses, spec) -> int:
+    """Rays the marcher left running (short ranges) over one batch of scans of poses (N, 3)."""
+    fn = jax.jit(jax.vmap(lambda a, b: lidar.scan(ts, jnp.int32(0), a, spec, b[None],
+                                                  return_unfinished=True)[1]))
+    left = np.asarray(fn(poses, poses[::-1]))
+    return int(left.reshape(-1)[0] if lidar.resolve_backend(spec) == "native" else left.sum())
+
+
 def bench_vehicle(n, repeats, min_time):
     p = VehicleParams()
     key = jax.random.PRNGKey(0)
@@ -93,7 +103,7 @@ def main():
 
     # jaxrace's default marching (12 steps + 36 for the beams still running), and in the same
     # run the baselines: a naive fixed 24-step trace and plain 48 steps (parity-grade, no refine)
-    schemes = [("scan", {})]
+    schemes = [("scan", {}), ("scan_native", {"backend": "native"})]
     if not args.no_baseline:
         schemes += [("scan_naive24", {"iterations": 24, "refine_iterations": 0}),
                     ("scan_plain48", {"iterations": 48, "refine_iterations": 0})]
@@ -104,9 +114,11 @@ def main():
                 repeats = max(1, min(64, 65536 // (n * max(beams // 108, 1))))
                 poses = free_poses(data[0], repeats * n, rng).reshape(repeats, n, 3)
                 c, per_s = bench_scan(ts, jnp.asarray(poses), spec, repeats, args.min_time)
+                left = count_unfinished(ts, jnp.asarray(poses[0]), spec)
                 log({"what": what, "beams": beams, "num_envs": n, "per_s": round(per_s, 1),
                      "compile_s": round(c, 3), "iterations": spec.iterations,
-                     "refine_iterations": spec.refine_iterations})
+                     "refine_iterations": spec.refine_iterations, "backend": spec.backend,
+                     "unfinished_rays": left})
     for n in sizes:
         repeats = max(1, min(256, 262144 // n))
         c, per_s = bench_vehicle(n, repeats, args.min_time)

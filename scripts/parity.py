@@ -83,12 +83,15 @@ def cmd_scan(args) -> dict:
     except ImportError as e:
         _fail(f"cannot import jaxrace.sim.lidar.scan_poses: {e}")
 
-    ranges = np.asarray(scan_poses(str(map_yaml), np.asarray(d["poses"]),
-                                   np.asarray(d["opp_poses"]), int(d["num_beams"]),
-                                   float(d["fov"]), float(d["max_range"])))
+    ranges, unfinished = scan_poses(str(map_yaml), np.asarray(d["poses"]),
+                                    np.asarray(d["opp_poses"]), int(d["num_beams"]),
+                                    float(d["fov"]), float(d["max_range"]),
+                                    backend=args.backend, return_unfinished=True)
+    ranges = np.asarray(ranges)
     np.savez(args.out, ranges=ranges)
     res = {"cmd": "scan", "fixture": str(args.fixture), "map_yaml": str(map_yaml),
-           "scans": int(ranges.shape[0]), "beams": int(ranges.shape[-1]), "out": str(args.out)}
+           "scans": int(ranges.shape[0]), "beams": int(ranges.shape[-1]), "out": str(args.out),
+           "backend": args.backend, "unfinished_rays": unfinished}
     if "ranges" in d.files:
         ref = np.asarray(d["ranges"])
         if ref.shape != ranges.shape:
@@ -116,6 +119,8 @@ def main(argv=None) -> None:
     sc.add_argument("fixture")
     sc.add_argument("--root", required=True, help="folder the fixture's map_yaml is relative to")
     sc.add_argument("--out", required=True)
+    sc.add_argument("--backend", choices=("jax", "native", "auto"), default="jax",
+                    help="LiDAR marcher (see jaxrace.sim.lidar.LidarSpec.backend)")
     args = ap.parse_args(argv)
     res = cmd_dynamics(args) if args.cmd == "dynamics" else cmd_scan(args)
     print(json.dumps(res))

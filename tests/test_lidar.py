@@ -11,7 +11,7 @@ from conftest import shared_path
 
 from jaxrace.sim import lidar
 from jaxrace.tracks.maps import OccupancyMap, distance_field
-from jaxrace.tracks.registry import TrackData, stack_tracks
+from jaxrace.tracks.registry import TrackData, load_trackset, stack_tracks
 
 FIXTURES = ["scan_Spielberg_map", "scan_berlin", "scan_columbia", "scan_skirk"]
 
@@ -88,3 +88,47 @@ def test_vmapped_batch_over_tracks():
     single = jnp.stack([lidar.scan(a, jnp.int32(0), p, spec) for p in poses])
     assert np.allclose(batched, single)
     assert np.all(np.isfinite(batched)) and np.all(batched > 0)
+
+
+# ----------------------------------------------------------------- the native CPU marcher
+
+
+def _native_or_skip():
+    from jaxrace.sim import native
+
+    if not native.available():
+        pytest.skip(f"native LiDAR kernel unavailable: {native.reason()}")
+
+
+def test_native_marcher_matches_converged_jax_under_nested_vmap():
+    _native_or_skip()
+    ts, data = load_trackset("default")
+    td = data[0]
+    rows, cols = np.nonzero(td.sdf > 0.3)
+    rng = np.random.default_rng(5)
+    pick = rng.integers(0, len(rows), 24)
+    xy = td.map.cell_to_world(np.stack([cols[pick] + 0.5, rows[pick] + 0.5], 1))
+    poses = jnp.asarray(np.concatenate([xy, rng.uniform(-np.pi, np.pi, (24, 1))], 1),
+                        jnp.float32).reshape(4, 6, 3)  # (envs, cars, 3): two vmap levels
+    conv = lidar.LidarSpec(stride=10, iterations=600, refine_iterations=0)
+    nat = lidar.LidarSpec(stride=10, backend="native")
+
+    def run(spec):
+        one = lambda p: lidar.scan(ts, jnp.int32(0), p, spec, return_unfinished=True)
+        return jax.jit(jax.vmap(jax.vmap(one)))(poses)
+
+    (r_ref, left_ref), (r_nat, left_nat) = run(conv), run(nat)
+    assert int(np.asarray(left_ref).sum()) == 0  # the reference itself converged
+    assert int(np.asarray(left_nat).max()) == 0  # no truncated ray
+    err = np.abs(np.asarray(r_nat) - np.asarray(r_ref))
+    assert np.mean(err <= 0.05) >= 0.999 and r_nat.shape == (4, 6, 108)
+
+
+def test_auto_backend_falls_back_to_jax_when_unavailable(monkeypatch):
+    from jaxrace.sim import native
+
+    monkeypatch.setitem(native._STATE, "ok", False)
+    monkeypatch.setitem(native._STATE, "why", "test")
+    assert lidar.resolve_backend(lidar.LidarSpec(backend="auto")) == "jax"
+    with pytest.raises(RuntimeError, match="native marcher is unavailable"):
+        lidar.resolve_backend(lidar.LidarSpec(backend="native"))

@@ -46,9 +46,7 @@ class BundleError(ValueError):
 
 
 def _package_dir() -> Path:
-    import jaxrace
-
-    return Path(jaxrace.__file__).resolve().parent
+    return Path(__file__).resolve().parents[1]
 
 
 def _source_path(mod: str, root: Path) -> Path | None:
@@ -261,7 +259,7 @@ def write_bundle(policy_path: str | os.PathLike, out_dir: str | os.PathLike) -> 
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text(text)
         compile(text, str(p), "exec")
-    from jaxrace import __version__
+    from jaxrace._version import __version__
 
     digest = hashlib.sha256(policy_path.read_bytes()).hexdigest()
     manifest = {"format": "jaxrace-car-bundle", "jaxrace_version": __version__,
@@ -286,7 +284,7 @@ def _top_init(car: _Module) -> str:
             names = list(ast.literal_eval(node.value))
     if not names:
         raise BundleError(f"{car.path} defines no __all__")
-    from jaxrace import __version__
+    from jaxrace._version import __version__
 
     doc = (ast.get_docstring(car.tree) or "").replace("from jaxrace.car import",
                                                       f"from {BUNDLE_NAME} import")

@@ -66,6 +66,9 @@ class EnvConfig:
     lidar_iterations: int | None = None
     lidar_refine_iterations: int | None = None
     lidar_refine_fraction: float = 0.25
+    # "jax" (fixed budget, any device), "native" (the CPU kernel: exact early exit, no truncated
+    # ray) or "auto" (native on CPU where it builds); see jaxrace.sim.lidar.LidarSpec.backend
+    lidar_backend: str = "jax"
     projection_window: int = 24  # raceline points searched on each side of the last projection
     collision_spacing: float = 0.05  # m between footprint test points
     # sensor noise (LiDAR noise and dropout, odometry noise) is drawn only when this is True;
@@ -91,7 +94,8 @@ class EnvConfig:
         ref = ref if ref is not None else 36
         return lidar.LidarSpec(num_beams=OL.NUM_BEAMS_FULL, fov=OL.FOV, max_range=OL.RANGE_CLIP,
                                stride=OL.BEAM_STRIDE if obs else 1, iterations=it,
-                               refine_iterations=ref, refine_fraction=self.lidar_refine_fraction)
+                               refine_iterations=ref, refine_fraction=self.lidar_refine_fraction,
+                               backend=self.lidar_backend)
 
 
 @struct.dataclass

@@ -73,7 +73,6 @@ class RaceVectorEnv(VectorEnv):
                  opponent: str | Callable = "pure_pursuit:1.5",
                  env_config: EnvConfig | None = None, **params: Any):
         from jaxrace.env import drivers
-        from jaxrace.eval.evaluate import parse_opponent
 
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -88,10 +87,10 @@ class RaceVectorEnv(VectorEnv):
         if callable(opponent):
             self._opp_fn, drv = opponent, None
         else:
-            drv = parse_opponent(opponent)
-            if drv is None:
+            if str(opponent).strip() == "self":
                 raise ValueError("opponent 'self' needs a callable (obs1 -> actions) here: pass "
                                  "a frozen copy of the learner")
+            drv = drivers.parse_driver(opponent)
             self._opp_fn = None
         self.opponent = opponent
         self.single_observation_space = spaces.Box(-np.inf, np.inf, (OL.OBS_SIZE,), np.float32)
@@ -103,11 +102,7 @@ class RaceVectorEnv(VectorEnv):
         def opp_actions(st, obs1):
             if drv is None:
                 return obs1  # host-computed actions passed straight through
-            if drv.kind == "pure_pursuit":
-                return jax.vmap(lambda s: drivers.pure_pursuit(s, envp, drv.lookahead,
-                                                               drv.speed)[1])(st)
-            return drivers.follow_the_gap(st.last_obs[:, 1], envp, speed_max=drv.speed,
-                                          speed_min=min(0.5, drv.speed))
+            return jax.vmap(lambda s: drivers.scripted_actions(drv, s, s.last_obs, envp)[1])(st)
 
         def reset(key):
             obs, st = jax.vmap(env.reset, (0, None))(jax.random.split(key, n), envp)

@@ -26,7 +26,10 @@ import numpy as np
 from jaxrace.tracks.registry import TrackSet
 from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
-__all__ = ["LidarSpec", "beam_angles", "box_ranges", "march", "scan", "scan_poses"]
+__all__ = ["BACKENDS", "LidarSpec", "beam_angles", "box_ranges", "march", "resolve_backend", "scan",
+           "scan_poses"]
+
+BACKENDS = ("jax", "native", "auto")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +41,9 @@ class LidarSpec:
     iterations: marching steps for every ray; then refine_iterations more for up to
     refine_fraction of the beams that have not stopped yet (see `march`).
     angle_table: 0 for exact beam angles; 2000 reproduces f1tenth_gym's sin/cos table.
+    backend: "jax" (the fixed-budget marcher above, any device), "native" (the CPU kernel of
+    `jaxrace.sim.native`: f1tenth_gym's early-exit loop, no budget, no truncated ray), or "auto"
+    (native on a CPU backend where it builds, else jax).
     """
 
     num_beams: int = 1080
@@ -48,8 +54,11 @@ class LidarSpec:
     refine_iterations: int = 36
     refine_fraction: float = 0.25
     angle_table: int = 0
+    backend: str = "jax"
 
     def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f"LidarSpec.backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.num_beams < 2 or self.stride < 1 or self.iterations < 1:
             raise ValueError(f"bad LidarSpec: {self}")
         if not (0 < self.fov <= 2 * np.pi) or self.max_range <= 0:
@@ -67,16 +76,24 @@ def beam_angles(spec: LidarSpec) -> np.ndarray:
     return full[:: spec.stride]
 
 
+def _beam_table(spec: LidarSpec) -> np.ndarray:
+    """(B, 3) [cos, sin, angle] of the beam angles relative to the sensor heading."""
+    ang = beam_angles(spec)
+    return np.stack([np.cos(ang), np.sin(ang), ang], axis=-1).astype(np.float32)
+
+
 def _directions(spec: LidarSpec, yaw: jax.Array) -> jax.Array:
-    """(B, 2) unit beam directions in the world frame for sensor heading yaw."""
-    ang = jnp.asarray(beam_angles(spec), jnp.float32)
-    theta = yaw + ang
+    """(B, 2) unit beam directions in the world frame for sensor heading yaw: the precomputed
+    beam table rotated by yaw (two trig calls per scan, not two per beam)."""
     if spec.angle_table:
         n = spec.angle_table
-        theta = jnp.mod(theta, 2 * jnp.pi)
+        theta = jnp.mod(yaw + jnp.asarray(beam_angles(spec), jnp.float32), 2 * jnp.pi)
         idx = jnp.floor(theta * (n / (2 * jnp.pi))).astype(jnp.int32)
         theta = idx.astype(jnp.float32) * (2 * jnp.pi / (n - 1))
-    return jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+        return jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+    tab = jnp.asarray(_beam_table(spec))
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * tab[:, 0] - s * tab[:, 1], s * tab[:, 0] + c * tab[:, 1]], axis=-1)
 
 
 def march(
@@ -88,13 +105,17 @@ def march(
     iterations: int = 12,
     refine_iterations: int = 0,
     refine_rays: int = 0,
-) -> jax.Array:
+    return_unfinished: bool = False,
+):
     """Range (m) along each unit direction dirs (B, 2) from origin (2,) to the map's obstacles.
 
     Plain sphere tracing (f1tenth_gym's scheme) with a fixed budget: `iterations` steps for
     every ray, then `refine_iterations` more for at most `refine_rays` of the rays that have not
     yet stopped (gathered into a fixed-size buffer, so the shapes stay static). Most rays stop in
     a handful of steps; the few that graze a wall get the long budget without all rays paying it.
+    The loop carries each ray's last lookup, so "still running" costs no extra gather; all rays
+    start in the sensor's cell, looked up once. With `return_unfinished`, also the number of rays
+    still running when the budget ran out (their ranges are short).
     """
     sdf = ts.sdf.reshape(-1)
     _, hp, wp = ts.sdf.shape
@@ -114,21 +135,28 @@ def march(
         row = jnp.clip(jnp.floor(pr + t * dr).astype(jnp.int32), 0, hp - 1)
         return sdf.at[base + row * wp + col].get(mode="promise_in_bounds")
 
-    def trace(t, dc, dr, n):
-        return jax.lax.fori_loop(0, n, lambda _, t: t + lookup(t, dc, dr), t)
+    def trace(t, d, dc, dr, n):
+        def body(_, td):
+            t = td[0] + td[1]
+            return t, lookup(t, dc, dr)
 
-    t = trace(lookup(jnp.zeros_like(dc), dc, dr), dc, dr, iterations)
+        return jax.lax.fori_loop(0, n, body, (t, d))
+
+    d0 = lookup(jnp.zeros(()), jnp.zeros(()), jnp.zeros(()))  # the sensor's own cell
+    t, d = trace(jnp.zeros_like(dc), jnp.broadcast_to(d0, dc.shape), dc, dr, iterations)
     if refine_iterations > 0 and refine_rays > 0:
         b = dirs.shape[0]
         m = min(refine_rays, b)
-        pending = (lookup(t, dc, dr) > 0.0) & (t < max_range)
+        pending = (d > 0.0) & (t < max_range)
         (idx,) = jnp.nonzero(pending, size=m, fill_value=b)
-        sub_dc = dc.at[idx].get(mode="fill", fill_value=0.0)
-        sub_dr = dr.at[idx].get(mode="fill", fill_value=0.0)
-        sub_t = trace(t.at[idx].get(mode="fill", fill_value=0.0), sub_dc, sub_dr,
-                      refine_iterations)
+        take = lambda x: x.at[idx].get(mode="fill", fill_value=0.0)
+        sub_t, sub_d = trace(take(t), take(d), take(dc), take(dr), refine_iterations)
         t = t.at[idx].set(sub_t, mode="drop")
-    return jnp.minimum(t, max_range)
+        d = d.at[idx].set(sub_d, mode="drop")
+    r = jnp.minimum(t, max_range)
+    if return_unfinished:
+        return r, jnp.sum((d > 0.0) & (t < max_range))
+    return r
 
 
 def box_ranges(origin: jax.Array, dirs: jax.Array, box_pose: jax.Array, length: float | jax.Array,
@@ -157,6 +185,23 @@ def box_ranges(origin: jax.Array, dirs: jax.Array, box_pose: jax.Array, length: 
     return jnp.where(hit, jnp.maximum(t_near, 0.0), jnp.inf)
 
 
+def resolve_backend(spec: LidarSpec) -> str:
+    """The marcher `spec` runs on: "jax" or "native" ("auto" picks native on a CPU backend
+    when the kernel builds)."""
+    if spec.backend == "jax":
+        return "jax"
+    from jaxrace.sim import native
+
+    if spec.backend == "auto" and jax.default_backend() != "cpu":
+        return "jax"
+    if native.available():
+        return "native"
+    if spec.backend == "native":
+        raise RuntimeError(f"LidarSpec(backend='native'): the native marcher is unavailable "
+                           f"({native.reason()})")
+    return "jax"
+
+
 def scan(
     ts: TrackSet,
     track_id: jax.Array,
@@ -170,6 +215,7 @@ def scan(
     offset: float | jax.Array = 0.0,
     noise_std: float | jax.Array = 0.0,
     key: jax.Array | None = None,
+    return_unfinished: bool = False,
 ) -> jax.Array:
     """One scan (B,) in metres from sensor pose [x, y, yaw] (m, m, rad) of track `track_id`.
 
@@ -180,8 +226,16 @@ def scan(
     max_range = spec.max_range if max_range is None else max_range
     origin = pose[:2] + offset * jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
     dirs = _directions(spec, pose[2])
-    r = march(ts, track_id, origin, dirs, max_range, spec.iterations, spec.refine_iterations,
-              int(np.ceil(spec.refine_fraction * spec.beams)))
+    if resolve_backend(spec) == "native" and isinstance(max_range, (int, float)):
+        from jaxrace.sim import native
+
+        sensor = jnp.concatenate([origin, pose[2:3]])
+        r, left = native.march_scans(ts.sdf, ts.origin, ts.resolution, track_id, sensor,
+                                     jnp.asarray(_beam_table(spec)), max_range, spec.angle_table)
+    else:
+        r, left = march(ts, track_id, origin, dirs, max_range, spec.iterations,
+                        spec.refine_iterations, int(np.ceil(spec.refine_fraction * spec.beams)),
+                        return_unfinished=True)
     if others is not None:
         valid = jnp.ones(others.shape[0], bool) if others_valid is None else others_valid
         rb = jax.vmap(lambda b: box_ranges(origin, dirs, b, car_length, car_width))(others)
@@ -189,6 +243,8 @@ def scan(
         r = jnp.minimum(r, rb.min(axis=0))
     if key is not None:
         r = r + noise_std * jax.random.normal(key, r.shape, r.dtype)
+    if return_unfinished:
+        return r, left
     return r
 
 
@@ -202,9 +258,12 @@ def scan_poses(
     iterations: int = 12,
     angle_table: int = 2000,
     binarize: str = "gym",
-) -> np.ndarray:
+    backend: str = "jax",
+    return_unfinished: bool = False,
+):
     """Host helper: scans (K, num_beams) for poses (K, 3) on a map yaml; opp_poses (K, 3) with
-    NaN rows for "no second car". Uses f1tenth_gym's binarisation by default (for parity)."""
+    NaN rows for "no second car". Uses f1tenth_gym's binarisation by default (for parity).
+    With `return_unfinished`, also the number of rays the marcher left running (truncated)."""
     from jaxrace.tracks.maps import distance_field, load_map
     from jaxrace.tracks.registry import TrackData, stack_tracks
 
@@ -215,7 +274,7 @@ def scan_poses(
     td = TrackData("scan", m, sdf, dummy, 4.0, np.zeros((4, 4)), dummy)
     ts = stack_tracks([td])
     spec = LidarSpec(num_beams=int(num_beams), fov=float(fov), max_range=float(max_range),
-                     iterations=iterations, angle_table=angle_table)
+                     iterations=iterations, angle_table=angle_table, backend=backend)
     poses = jnp.asarray(poses, jnp.float32)
     if opp_poses is None:
         opp = np.zeros_like(np.asarray(poses))
@@ -224,5 +283,9 @@ def scan_poses(
         opp = np.asarray(opp_poses, np.float64)
         valid = ~np.isnan(opp).any(axis=1)
         opp = np.nan_to_num(opp)
-    fn = jax.jit(jax.vmap(lambda p, o, v: scan(ts, jnp.int32(0), p, spec, o[None], v[None])))
-    return np.asarray(fn(poses, jnp.asarray(opp, jnp.float32), jnp.asarray(valid)))
+    fn = jax.jit(jax.vmap(lambda p, o, v: scan(ts, jnp.int32(0), p, spec, o[None], v[None],
+                                               return_unfinished=True)))
+    r, left = fn(poses, jnp.asarray(opp, jnp.float32), jnp.asarray(valid))
+    native = resolve_backend(spec) == "native"  # native: one batch-wide total, broadcast
+    left = int(np.asarray(left).reshape(-1)[0] if native else np.asarray(left).sum())
+    return (np.asarray(r), left) if return_unfinished else np.asarray(r)
