@@ -34,7 +34,7 @@ def test_reference_lap_matches_the_speed_profile_estimate():
     td = data[0]
     cap = Config().speed_max
     env, envp = E.eval_env(ts, num_agents=1, max_time=E.solo_horizon(td, cap))
-    rec = E.make_episodes(env, envp, E.Driver("raceline", cap), None)(
+    rec = E.make_episodes(env, envp, E.Driver("raceline", cap, E.reference_lookahead(cap)), None)(
         None, jax.random.split(jax.random.PRNGKey(0), 2))
     assert not rec["ego_crashed"].any() and (rec["lap2"] > 0).all()
     est = td.lap_time_at_cap(cap)

@@ -56,12 +56,12 @@ __all__ = [
     "make_trace",
     "parse_opponent",
     "pool_rows",
+    "reference_lookahead",
     "run_closed_loop",
     "solo_horizon",
 ]
 
 DRIVER_KINDS = ("policy", "pure_pursuit", "follow_the_gap", "raceline")
-REFERENCE_LOOKAHEAD = 0.6  # m, the raceline driver's pure-pursuit lookahead
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +132,12 @@ def control_dt(env: RaceEnv, envp: EnvParams) -> float:
 
 def _num_steps(env, envp) -> int:
     return math.ceil(float(envp.max_time) / control_dt(env, envp)) + 1
+
+
+def reference_lookahead(speed_cap: float) -> float:
+    """m, the raceline driver's pure-pursuit lookahead: 0.6 m up to 4.5 m/s, 1.0 m above (on
+    the shipped tracks 0.6 m oscillates into a wall at 6 m/s, 1.5 m cuts an apex)."""
+    return 0.6 if speed_cap <= 4.5 else 1.0
 
 
 def solo_horizon(track_data, speed_cap: float) -> float:
@@ -416,7 +422,7 @@ def evaluate_track(tracks, track_data, ego: Driver, opp: Driver | None,
     ref = None if reference_cache is None else reference_cache.get(ck)
     if ref is None:
         ref = M.summarize_solo(make_episodes(
-            s_env, s_envp, Driver("raceline", cap, REFERENCE_LOOKAHEAD), None)(None, solo_keys))
+            s_env, s_envp, Driver("raceline", cap, reference_lookahead(cap)), None)(None, solo_keys))
         if reference_cache is not None:
             reference_cache[ck] = ref
     row = M.with_references(row, solo, ref)

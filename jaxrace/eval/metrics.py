@@ -21,7 +21,7 @@ are the env's unwrapped `race_pos` (m), so a lead is never wrapped to +-L/2.
 | race_lap_time_s | mean over race episodes with one of the ego's first lap from the standing start, with the opponent |
 | solo_lap_time_s | the policy alone on the track (no opponent), mean of its second (flying) lap |
 | solo_start_lap_time_s | the policy alone, mean first lap from the same standing start |
-| reference_lap_time_s | the raceline driver's flying lap: pure pursuit of the raceline at its speed profile clipped to the policy's speed cap, same env and starts, same run |
+| reference_lap_time_s | the raceline driver's flying lap: pure pursuit of the raceline (`evaluate.reference_lookahead`) at the raceline's speed profile clipped to the policy's speed cap, same env and standing starts, same run |
 | solo_lap_ratio | solo_lap_time_s / reference_lap_time_s (per track, each with its own reference) |
 | time_lost_to_traffic_s | race_lap_time_s - solo_start_lap_time_s: both first laps from the same standing start, with and without the opponent |
 | solo_collision_rate | fraction of solo episodes where the policy crashed |
