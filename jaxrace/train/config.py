@@ -50,10 +50,8 @@ class Config:
     num_agents: int = 2  # cars per env (1 = single-car racing)
     max_time: float = 30.0  # s, episode time limit (truncation, bootstrapped)
     substeps: int = 5  # physics steps of 0.01 s per control step
-    # LiDAR marching budget (jaxrace.lidar): steps for every beam, then more for up to a quarter
-    # of them. The default gives converged ranges (as a real LiDAR); a truncated budget reads
-    # long grazing beams short, and a policy trained on that crashed 95% of runs once the ranges
-    # were exact (24 plain steps: 1.1% of beams >0.5 m short on the default track)
+    # LiDAR marching budget (jaxrace.sim.lidar): steps for every beam, then more for up to a
+    # quarter of them; the default gives converged ranges, as a real LiDAR (docs/decisions.md)
     lidar_iterations: int = 12
     lidar_refine_iterations: int = 36
     speed_max: float = 3.0  # m/s, the speed action +1 maps to
@@ -249,10 +247,8 @@ class Config:
 
 # Presets: "quick" shows learning within minutes on a 2-core laptop; "cpu" targets overtaking a
 # 1.5 m/s pure-pursuit car on a 2-core CPU in ~20 min; "gpu" uses thousands of envs.
-# rew_collision = -100: stuck behind a slower car the learner loses ~1 reward per step, so with
-# the env's -5 (crash cost ~ -5 - the lost future ~100) passing 2 s sooner pays for a ~20%
-# collision risk and the policy learns risky passes (30% collisions); at -100 it waits for a
-# clear pass (1% collisions, same lap time, in a 64-env x 300-update experiment).
+# rew_collision = -100: at the env's -5 a pass 2 s sooner pays for a ~20% crash risk, so the
+# policy learns risky passes (docs/decisions.md).
 PRESETS: dict[str, dict[str, Any]] = {
     # CI-sized: the unit tests' config (scripted + pool + self-play envs, small network)
     "test": {"num_envs": 16, "num_steps": 16, "num_updates": 60, "num_minibatches": 2,
