@@ -11,9 +11,8 @@ Action distribution (``Config.action_dist``):
   whose sample is unbounded; the env clips the sample to [-1, 1]. Log-prob and entropy are the
   exact analytic ones of the unclipped sample (what PPO's ratio needs), there is no arctanh of a
   saturated value (the float32 NaN source of squashed policies), and the deterministic action
-  (the mean) is always a legal command. Bounding the mean stops the failure seen in the paper's
-  deployed policy, whose linear mean drifted far outside the box (speed means ~9.6 for a [0, 3]
-  range) so that clipping, not the policy, chose the action.
+  (the mean) is always a legal command: with a bounded mean the policy, not the env's clipping,
+  chooses the action (docs/decisions.md).
 - ``"tanh"``: a tanh-squashed Gaussian. The rollout stores the *pre-tanh* sample u; the env gets
   tanh(u); log pi(a) = log N(u) - sum log(1 - tanh(u)^2) with the stable form
   log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)). Its entropy has no closed form; it is
