@@ -105,6 +105,50 @@ def test_fused_vs_single_sensors_and_no_wall_lock(results):
         study.summarize(results, cfg=CFG, warmup_s=-1.0)
 
 
+def test_trust_flag_follows_reported_std_and_age(results):
+    """ok = a measurement within max_age and both reported std (the filter's times
+    std_scale) <= max_pos_std; flagged outputs stay within 2 std about 95 % of the time."""
+    est = estimator.OpponentEstimator(sensors=CFG.sensors, std_scale=2.0, max_age=1.0,
+                                      max_pos_std=0.25)
+    est.state = est.state._replace(initialized=np.bool_(True), t_accept=np.float64(10.0))
+    P = np.diag([0.1 ** 2, 0.12 ** 2, 1.0, 1.0, 1.0])
+    assert np.allclose(est.std(P), [0.2, 0.24])
+    assert est.ok(10.5, P) and est.ok(11.0, P) and not est.ok(11.2, P)  # age
+    assert not est.ok(10.5, np.diag([0.1 ** 2, 0.13 ** 2, 1.0, 1.0, 1.0]))  # 0.26 m > 0.25
+    with pytest.raises(ValueError, match="std_scale"):
+        estimator.OpponentEstimator(std_scale=0.0)
+    for r in results:  # the study records the same rule
+        init = np.all(np.isfinite(r.out_x), axis=1)
+        rule = init & (r.out_age <= 2.0) & (np.max(np.nan_to_num(r.out_std, nan=9.0), 1) <= 0.25)
+        assert np.array_equal(r.out_ok, rule)
+    cover = study.summarize(results, cfg=CFG)["ok_within_2std"]
+    assert min(cover) >= 0.85, cover  # calibrated to 0.95 on other tracks; 3 short runs here
+
+
+def _fake_result(err, std, age):
+    n = len(err)
+    z1, z2 = np.zeros(0), np.zeros((0, 2))
+    return study.EpisodeResult(
+        out_t=0.1 * np.arange(1, n + 1), out_age=age, out_std=std, out_ok=np.ones(n, bool),
+        out_x=err, out_gt=np.zeros((n, 2)), lidar_t=z1, lidar_p=z2, lidar_gt=z2,
+        lidar_raw=z2, yolo_t=z1, yolo_p=z2, yolo_raw=z2, yolo_gt=z2, depth_t=z1, depth_p=z2,
+        depth_raw=z2, depth_gt=z2, event_t=z1, event_x=z2, event_gt=z2, counts={},
+        crashed=False)
+
+
+def test_calibrate_trust_recovers_an_overconfidence_factor():
+    """Errors drawn with 1.5x the filter's std: 95 % per axis within 2 std needs a scale of
+    1.5 * 1.96 / 2."""
+    rng = np.random.default_rng(0)
+    std = np.full((20000, 2), 0.05) * rng.uniform(0.5, 1.5, (20000, 1))
+    res = [_fake_result(1.5 * std * rng.standard_normal(std.shape), std,
+                        rng.uniform(0.0, 1.0, 20000))]
+    assert study.calibrate_trust(res, warmup_s=0.0) == pytest.approx(1.5 * 1.96 / 2, abs=0.04)
+    stale = [_fake_result(res[0].out_x, std, np.full(20000, 3.0))]  # all older than max_age
+    with pytest.raises(ValueError, match="no scale"):
+        study.calibrate_trust(stale, warmup_s=0.0)
+
+
 def test_ct_needs_world_ego_motion():
     with pytest.raises(ValueError, match="corotating"):
         estimator.OpponentEstimator(sensors=CFG.sensors.replace(ego_motion="corotating"))

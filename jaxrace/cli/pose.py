@@ -6,6 +6,7 @@ runs, or calibrate it.
   python scripts/estimate_pose.py --calibrate --log logged_data.csv
   python scripts/estimate_pose.py --episodes 100 [--track T] [--seed S] [--plot OUT.png] --json
   python scripts/estimate_pose.py --calibrate --episodes 20 [--seed 1000]
+  python scripts/estimate_pose.py --calibrate-trust --episodes 20 [--track T1,T2] [--seed 1000]
 
 ``--rows A:B``: 1-based data rows, inclusive, as the log README counts them (9:246 = the paper's
 rows, file lines 10-247). The filter is fed every row from the first up to B; rows A..B are
@@ -19,7 +20,9 @@ jaxrace.perception.settings.SIM_SETTINGS, scored at 10 Hz in the ego frame). ``-
 name or map yaml (default: tracks/default, else the shared Spielberg map). The last line (with
 --json) is {"rmse": {"lidar", "depth", "yolo", "ukf"}: [x, y], "track_loss_rate",
 "wrong_cluster_share", "episodes", ...}; see jaxrace.perception.study.summarize for the
-definitions. ``--calibrate --episodes N`` refits the simulated sensor models instead.
+definitions. ``--calibrate --episodes N`` refits the simulated sensor models instead;
+``--calibrate-trust --episodes N`` fits the estimator's std scale (its trust flag) on N runs of
+each track of the comma-separated ``--track`` list (the largest of the per-track scales).
 """
 
 from __future__ import annotations
@@ -62,13 +65,15 @@ def main(argv=None) -> int:
                     help="--episodes: processes for the (numpy) filter pass")
     ap.add_argument("--calibrate", action="store_true",
                     help="re-run the calibration on this log and print the chosen settings")
+    ap.add_argument("--calibrate-trust", action="store_true",
+                    help="--episodes: fit the estimator's std scale behind its trust flag")
     a = ap.parse_args(argv)
     if (a.log is None) == (a.episodes is None):
         ap.error("give exactly one of --log FILE.csv or --episodes N")
     if a.episodes is not None:
         return _episodes(ap, a)
-    if a.track is not None or a.seed is not None:
-        ap.error("--track and --seed go with --episodes")
+    if a.track is not None or a.seed is not None or a.calibrate_trust:
+        ap.error("--track, --seed and --calibrate-trust go with --episodes")
     try:
         log = logs.read_log(_resolve(a.log))
     except ValueError as e:
@@ -125,6 +130,10 @@ def _episodes(ap, a) -> int:
     from jaxrace.perception import study
 
     t0 = time.time()
+    if a.calibrate and a.calibrate_trust:
+        ap.error("give one of --calibrate and --calibrate-trust")
+    if a.calibrate_trust:
+        return _calibrate_trust(ap, a, study, t0)
     if a.calibrate:
         seed = 1000 if a.seed is None else a.seed
         s, fit = study.calibrate_sim_settings(a.episodes, a.track, seed=seed)
@@ -157,7 +166,9 @@ def _episodes(ap, a) -> int:
     w = summ["ukf_with_warmup"]
     print(f"  ukf incl. warm-up {w[0]:.4f} / {w[1]:.4f}   n={n['ukf'] + n['ukf_warmup']}")
     w = summ["ukf_when_ok"]
-    print(f"  ukf when flagged ok {w[0]:.4f} / {w[1]:.4f}   ({summ['ok_share']:.3f} of outputs)")
+    c = summ["ok_within_2std"]
+    print(f"  ukf when flagged ok {w[0]:.4f} / {w[1]:.4f}   ({summ['ok_share']:.3f} of outputs; "
+          f"within 2 std {c[0]:.3f} / {c[1]:.3f})")
     print("paired, on each sensor's own samples (sensor | UKF right after that update):")
     for k, v in summ["paired"].items():
         print(f"  {k:6s} {v['sensor'][0]:.4f} / {v['sensor'][1]:.4f} | "
@@ -177,6 +188,7 @@ def _episodes(ap, a) -> int:
                "ukf_with_warmup": [round(v, 6) for v in summ["ukf_with_warmup"]],
                "ukf_when_ok": [round(v, 6) for v in summ["ukf_when_ok"]],
                "ok_share": round(summ["ok_share"], 6),
+               "ok_within_2std": [round(v, 6) for v in summ["ok_within_2std"]],
                "paired": {k: {"sensor": [round(x, 6) for x in v["sensor"]],
                               "ukf": [round(x, 6) for x in v["ukf"]], "n": v["n"]}
                           for k, v in summ["paired"].items()},
@@ -184,6 +196,27 @@ def _episodes(ap, a) -> int:
                "max_loss_s": summ["max_loss_s"], "crashed": summ["crashed"], "n": n,
                "seed": seed, "seconds": round(dt, 1)}
         print(json.dumps(_finite(out)))
+    return 0
+
+
+def _calibrate_trust(ap, a, study, t0) -> int:
+    """--calibrate-trust: the std scale of the estimator's trust flag on pooled runs."""
+    seed = 1000 if a.seed is None else a.seed
+    tracks = a.track.split(",") if a.track else [study.default_track()]
+    per_track = {}
+    try:
+        for track in tracks:
+            res = study.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
+                                  workers=a.workers, keep=None, est_kw={"std_scale": 1.0})[1]
+            per_track[track] = study.calibrate_trust(res, warmup_s=a.warmup)
+    except (ValueError, OSError) as e:
+        ap.error(str(e))
+    scale = max(per_track.values())  # the flag honest on every track
+    print(f"trust std scale {scale:g} (per track {per_track}) on {a.episodes} episodes each "
+          f"(seed {seed}, {time.time() - t0:.0f} s): set estimator.TRUST_STD_SCALE")
+    if a.json:
+        print(json.dumps({"std_scale": scale, "per_track": per_track, "episodes": a.episodes,
+                          "seed": seed}))
     return 0
 
 

@@ -18,6 +18,8 @@ On top of :func:`jaxrace.perception.ukf.tracker_step`, :class:`OpponentEstimator
   detection widens the kinematic covariance (``reject_inflation``) so the camera / LiDAR can
   pull a manoeuvring track back instead of the track being lost.
 * the chosen box's yaw updates the direction of the velocity (``heading_sigma``).
+* a trust flag from the filter's own covariance (scaled by the calibrated
+  :data:`TRUST_STD_SCALE`) and the time since the last accepted measurement.
 
 Closed loop::
 
@@ -54,6 +56,7 @@ from .settings import (
 )
 
 __all__ = [
+    "TRUST_STD_SCALE",
     "OpponentEstimator",
     "box_ranges",
     "compose_pose",
@@ -61,6 +64,13 @@ __all__ = [
     "relative_pose",
     "visible_in_scan",
 ]
+
+
+# Scale from the filter's position std to the reported one, so that 95 % of the outputs flagged
+# trustworthy lie within 2 reported std per axis: study.calibrate_trust on calibration runs,
+# the larger of the tracks' scales (`scripts/estimate_pose.py --calibrate-trust --episodes 40
+# --seed 1000 --track default,<shared>/tracks/Spielberg/Spielberg_map.yaml`: 1.17 and 0.973).
+TRUST_STD_SCALE = 1.17
 
 
 # --------------------------------------------------------------------------- geometry
@@ -117,14 +127,19 @@ class OpponentEstimator:
     Low-level (ego frame; ``odom`` = the ego's odometry pose [x, y, yaw] in any fixed frame,
     used only through increments): :meth:`lidar_step`, :meth:`camera_step`, :meth:`predict`.
     Closed loop (world frame, every control step): :meth:`update`.
+
+    Trust: :meth:`std` is the reported position std per axis (the filter's, times
+    ``std_scale``); :meth:`ok` flags an output trustworthy when a measurement was accepted
+    within ``max_age`` s and both reported std are at most ``max_pos_std`` (0.25 m: then 2 std,
+    the 95 % bound, stays within the 0.5 m that counts as a lost track).
     """
 
     def __init__(self, settings: PoseSettings = SIM_SETTINGS, sensors: SimSensors = SIM_SENSORS,
-                 seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.5,
+                 seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.25,
                  heading_sigma: float = 0.05, heading_min_speed: float = 0.5,
-                 reject_inflation: float = 4.0):
-        if max_age <= 0 or max_pos_std <= 0 or heading_sigma <= 0:
-            raise ValueError("max_age, max_pos_std and heading_sigma must be > 0")
+                 reject_inflation: float = 4.0, std_scale: float = TRUST_STD_SCALE):
+        if max_age <= 0 or max_pos_std <= 0 or heading_sigma <= 0 or std_scale <= 0:
+            raise ValueError("max_age, max_pos_std, heading_sigma and std_scale must be > 0")
         if settings.motion_model == "ct" and sensors.ego_motion == "corotating":
             raise ValueError("motion_model 'ct' needs SimSensors.ego_motion 'world' or 'none' "
                              "(its turn rate is the opponent's own; 'corotating' turns the "
@@ -139,6 +154,7 @@ class OpponentEstimator:
         self.seed = seed
         self.max_age = max_age
         self.max_pos_std = max_pos_std
+        self.std_scale = std_scale
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -259,11 +275,18 @@ class OpponentEstimator:
         state, ego = self._moved(odom)
         return ukf.tracker_predict(state, t, self.s, ego)
 
+    def std(self, P) -> np.ndarray:
+        """Reported position std (x, y) [m] of an estimate with covariance ``P``: the filter's
+        times ``std_scale`` (calibrated, see :data:`TRUST_STD_SCALE`)."""
+        P = np.asarray(P, float)
+        return self.std_scale * np.sqrt(np.array([P[0, 0], P[1, 1]]))
+
     def ok(self, t: float, P) -> bool:
-        """Trustworthy: initialised, an accepted update within ``max_age`` s and position std
-        below ``max_pos_std`` m."""
+        """Trustworthy at ``t`` [s] with covariance ``P`` (from :meth:`predict`): initialised,
+        a measurement accepted within ``max_age`` s and both :meth:`std` at most
+        ``max_pos_std`` m."""
         return (self.initialized and (t - float(self.state.t_accept)) <= self.max_age
-                and bool(np.sqrt(max(P[0, 0], P[1, 1])) <= self.max_pos_std))
+                and bool(np.max(self.std(P)) <= self.max_pos_std))
 
     def detect(self, scan):
         """LiDAR detector on one full scan: candidate centres (K, 2) [m] and yaws (K,) [rad,

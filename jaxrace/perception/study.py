@@ -24,7 +24,8 @@ view. Episodes that end in a crash are cut before it. The filter (numpy,
 :data:`~jaxrace.perception.settings.SIM_SETTINGS`) is fed the events causally and predicted to
 a 10 Hz output grid, which is scored against the truth.
 
-Study: ``python scripts/estimate_pose.py --episodes 100 --json`` (:func:`run_study`).
+Study: ``python scripts/estimate_pose.py --episodes 100 --json`` (:func:`run_study`); the
+estimator's trust flag is calibrated on such runs by :func:`calibrate_trust`.
 Units: m, rad, s throughout. Needs numpy; JAX only for the rollouts, scipy for the fits,
 matplotlib for the plot.
 """
@@ -48,6 +49,7 @@ __all__ = [
     "EpisodeResult",
     "SimConfig",
     "calibrate_sim_settings",
+    "calibrate_trust",
     "default_track",
     "fit_sim_range_model",
     "plot_episode",
@@ -274,7 +276,8 @@ def _nearest(centres, target):
 class EpisodeResult:
     """Per-episode streams for scoring/plotting, all in the ego base frame [m]. ``out_*``:
     10 Hz outputs (``out_x`` NaN before the first initialisation; ``out_age`` [s] since the
-    last used measurement; ``out_ok`` the estimator's own trust flag,
+    last used measurement; ``out_std`` the reported std per axis,
+    :meth:`OpponentEstimator.std`; ``out_ok`` the estimator's own trust flag,
     :meth:`OpponentEstimator.ok`); ``lidar_*``: LiDAR updates the filter used (chosen
     candidate, base frame with the true mount); ``cam_*``: true camera detections (YOLO /
     depth points with the calibrated offsets, and raw ``r (cos, sin)``);
@@ -282,6 +285,7 @@ class EpisodeResult:
 
     out_t: np.ndarray
     out_age: np.ndarray
+    out_std: np.ndarray
     out_ok: np.ndarray
     out_x: np.ndarray
     out_gt: np.ndarray
@@ -390,6 +394,7 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
         if output_tick[k]:
             x, P = est.predict(t, odom[k])
             rec["out_ok"].append(bool(est.ok(t, P)))
+            rec["out_std"].append(est.std(P))
             rec["out_t"].append(t)
             rec["out_age"].append(t - float(est.state.t_accept) if est.initialized
                                   else math.inf)
@@ -402,6 +407,20 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
               for k, v in rec.items() if k != "out_ok"}
     return EpisodeResult(**arrays, out_ok=np.array(rec["out_ok"], bool), counts=cnt,
                          crashed=ep.crashed)
+
+
+def _scored(results: list, warmup_s: float) -> tuple:
+    """Per episode: the first initialised output time (inf if never) and the mask of the 10 Hz
+    outputs scored (initialised, ``warmup_s`` [s] after that time or later)."""
+    if warmup_s < 0:
+        raise ValueError(f"warmup_s must be >= 0, got {warmup_s}")
+    t_init, masks = [], []
+    for r in results:
+        h = np.all(np.isfinite(r.out_x), axis=1)
+        ti = r.out_t[h][0] if h.any() else math.inf
+        t_init.append(ti)
+        masks.append(h & (r.out_t >= ti + warmup_s))
+    return t_init, masks
 
 
 def _rmse(est, gt):
@@ -424,8 +443,10 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
       second) after the track's first initialisation on: the continuous estimate, predicted
       between measurements. ``ukf_with_warmup``: the same including the warm-up.
     * ``ukf_when_ok``: the 10 Hz RMSE over the scored outputs the estimator itself flags as
-      trustworthy (:meth:`OpponentEstimator.ok`: a recent update, position std <= 0.5 m), and
-      ``ok_share`` their share: what a consumer that honours the flag sees.
+      trustworthy (:meth:`OpponentEstimator.ok`: a recent update, reported std <= 0.25 m), and
+      ``ok_share`` their share: what a consumer that honours the flag sees;
+      ``ok_within_2std = [x, y]`` the share of those whose error is within 2 reported std
+      (:meth:`OpponentEstimator.std`) on that axis (calibrated to 0.95).
     * ``paired[sensor]``: on that sensor's own samples after the warm-up, the sensor's RMSE
       and the filter's right after that step's update (``{"sensor", "ukf", "n"}``): the
       like-for-like comparison (the paper logged its filter at the measurement rows).
@@ -434,18 +455,15 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
     * ``wrong_cluster_share``: share of the used LiDAR updates whose chosen cluster centre lies
       more than 0.5 m from the true opponent centre (a wall or clutter, not the car).
     """
-    if warmup_s < 0:
-        raise ValueError(f"warmup_s must be >= 0, got {warmup_s}")
     cat = lambda a: np.concatenate([getattr(r, a) for r in results]) if results else np.zeros(0)
     cat2 = lambda a: np.concatenate([getattr(r, a).reshape(-1, 2) for r in results])
     ox, og = cat2("out_x"), cat2("out_gt")
     have = np.all(np.isfinite(ox), axis=1)
-    t_init = []  # per episode: first initialised output time (inf if never)
-    for r in results:
-        h = np.all(np.isfinite(r.out_x), axis=1)
-        t_init.append(r.out_t[h][0] if h.any() else math.inf)
-    scored = have & np.concatenate([r.out_t >= ti + warmup_s for r, ti in zip(results, t_init)])
+    t_init, masks = _scored(results, warmup_s)
+    scored = np.concatenate(masks)
     okv = np.concatenate([r.out_ok for r in results]) if results else np.zeros(0, bool)
+    sok = scored & okv
+    within = np.abs(ox[sok] - og[sok]) <= 2.0 * cat2("out_std")[sok]
     err = np.hypot(*(ox[scored] - og[scored]).T)
     best = 0
     for r, ti in zip(results, t_init):
@@ -481,6 +499,8 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
         "ukf_with_warmup": _rmse(ox[have], og[have]),
         "ukf_when_ok": _rmse(ox[scored & okv], og[scored & okv]),
         "ok_share": float(np.mean(okv[scored])) if scored.any() else 0.0,
+        "ok_within_2std": ([float(v) for v in within.mean(axis=0)] if len(within)
+                           else [math.nan, math.nan]),
         "rmse_raw": {"lidar": _rmse(cat2("lidar_raw"), cat2("lidar_gt")),
                      "depth": _rmse(cat2("depth_raw"), cat2("depth_gt")),
                      "yolo": _rmse(cat2("yolo_raw"), cat2("yolo_gt"))},
@@ -504,17 +524,19 @@ def summarize(results: list, loss_threshold: float = 0.5, cfg: SimConfig = SimCo
 
 
 def _process_job(job):
-    ep, cfg, settings, seed = job
-    return process_episode(ep, cfg, settings, seed=seed)
+    ep, cfg, settings, seed, est_kw = job
+    return process_episode(ep, cfg, settings, seed=seed, est_kw=est_kw)
 
 
 def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = SimConfig(),
               settings: PoseSettings = SIM_SETTINGS, seed: int = 0, chunk: int = 25,
-              keep: int = 1, warmup_s: float = 1.0, workers: int = 1) -> tuple:
+              keep: int = 1, warmup_s: float = 1.0, workers: int = 1,
+              est_kw: dict | None = None) -> tuple:
     """Simulate ``episodes`` runs (JAX, in chunks of ``chunk``), run each through the
-    detectors and the filter (numpy; in ``workers`` processes), and score them
-    (:func:`summarize`). Returns ``(summary, kept)`` with the first ``keep``
-    :class:`EpisodeResult` for plotting. Results do not depend on ``workers``."""
+    detectors and the filter (numpy; in ``workers`` processes; ``est_kw``: extra
+    :class:`OpponentEstimator` options), and score them (:func:`summarize`). Returns
+    ``(summary, results)``: the first ``keep`` :class:`EpisodeResult` (all with ``keep=None``).
+    Results do not depend on ``workers``."""
     if episodes < 1 or chunk < 1 or workers < 1:
         raise ValueError(f"need episodes, chunk and workers >= 1, got {episodes}, {chunk}, "
                          f"{workers}")
@@ -528,7 +550,7 @@ def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = Si
         for first in range(0, episodes, chunk):
             n = min(chunk, episodes - first)
             eps = simulate_episodes(n, track, cfg, seed, first)
-            jobs = [(ep, cfg, settings, (seed * 1_000_003 + first + i) % (2 ** 31))
+            jobs = [(ep, cfg, settings, (seed * 1_000_003 + first + i) % (2 ** 31), est_kw)
                     for i, ep in enumerate(eps)]
             results.extend(pool.map(_process_job, jobs) if pool else map(_process_job, jobs))
     finally:
@@ -536,6 +558,29 @@ def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = Si
             pool.close()
             pool.join()
     return summarize(results, cfg=cfg, warmup_s=warmup_s), results[:keep]
+
+
+def calibrate_trust(results: list, max_age: float = 2.0, max_pos_std: float = 0.25,
+                    warmup_s: float = 1.0, coverage: float = 0.95) -> float:
+    """The ``std_scale`` of :class:`OpponentEstimator` that makes its trust flag honest: the
+    smallest scale (on a 0.001 grid) with which, among the scored outputs flagged ok (a
+    measurement within ``max_age`` s, both reported std <= ``max_pos_std`` m), a share
+    ``coverage`` has an error within 2 reported std on each axis. ``results``:
+    :class:`EpisodeResult` of an estimator run with ``std_scale=1`` (its ``out_std`` is then
+    the filter's own)."""
+    if not 0 < coverage < 1:
+        raise ValueError(f"coverage must be in (0, 1), got {coverage}")
+    _, masks = _scored(results, warmup_s)
+    m = np.concatenate(masks) & (np.concatenate([r.out_age for r in results]) <= max_age)
+    sd = np.concatenate([r.out_std for r in results])[m]
+    u = np.abs(np.concatenate([r.out_x - r.out_gt for r in results])[m]) / sd
+    sd_max = np.max(sd, axis=1)
+    for scale in np.arange(1, 20001) * 1e-3:
+        ok = scale * sd_max <= max_pos_std
+        if ok.any() and np.all(np.mean(u[ok] <= 2.0 * scale, axis=0) >= coverage):
+            return float(round(scale, 3))
+    raise ValueError("calibrate_trust: no scale up to 20 meets the coverage with outputs "
+                     "flagged ok (too few scored outputs with a recent measurement?)")
 
 
 # --------------------------------------------------------------------------- calibration
