@@ -9,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 
+from jaxrace.env.drivers import ScriptedDriver
 from jaxrace.eval import evaluate as E
 from jaxrace.eval import metrics as M
 from jaxrace.tracks.registry import load_trackset
@@ -24,7 +25,7 @@ def test_parse_opponent_and_driver_errors():
         with pytest.raises(ValueError):
             E.parse_opponent(bad)
     with pytest.raises(ValueError, match="driver kind"):
-        E.Driver("teleport")
+        E.Driver("pure_pursuit")  # scripted drivers are the env's
 
 
 def test_reference_lap_matches_the_speed_profile_estimate():
@@ -46,7 +47,8 @@ def test_make_episodes_needs_policy():
     env, envp = E.eval_env(ts, max_time=1.0)
     with pytest.raises(ValueError, match="policy"):
         E.make_episodes(env, envp, E.Driver("policy"), None)
-    run = E.make_episodes(env, envp, E.Driver("pure_pursuit", 1.0), E.Driver("pure_pursuit"))
+    run = E.make_episodes(env, envp, ScriptedDriver("pure_pursuit", 1.0),
+                          ScriptedDriver("pure_pursuit"))
     with pytest.raises(ValueError, match="keys"):
         run(None, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="start_gap"):
@@ -112,7 +114,7 @@ def test_closed_loop_true_arm_matches_the_env(ring_policy, ring_yaml):
     ts, _ = load_trackset([str(ring_yaml)])
     env, envp = E.eval_env(ts, ring_policy.config, scan_mode="full", max_time=1.0)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    opp = E.Driver("pure_pursuit", 1.0)
+    opp = ScriptedDriver("pure_pursuit", 1.0)
     run = E.make_episodes(env, envp, E.Driver("policy"), opp, ring_policy)
     rec_env = run(ring_policy.pparams, keys)
     # NaN weights: every ego action is non-finite, counted for the ego only and flagged

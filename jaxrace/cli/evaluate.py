@@ -135,6 +135,7 @@ def pick_episode(rec) -> int:
 @cli_main
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from jaxrace.env.drivers import ScriptedDriver
     from jaxrace.eval import plots
     from jaxrace.tracks.registry import load_trackset
     from jaxrace.train.policy import load_policy, resolve_checkpoint
@@ -145,8 +146,8 @@ def main(argv=None) -> int:
     tracks = args.track or (list(policy.config.track) if policy is not None else ["default"])
     drivers = [E.Driver("policy")] if policy is not None else []
     if args.baselines or policy is None:
-        drivers += [E.Driver("pure_pursuit", args.pp_speed),
-                    E.Driver("follow_the_gap", args.ftg_speed)]
+        drivers += [ScriptedDriver("pure_pursuit", args.pp_speed),
+                    ScriptedDriver("follow_the_gap", args.ftg_speed)]
     name = "baselines" if ck is None else (ck.parent.name if ck.name == "checkpoint" else ck.name)
     out = Path(args.out or f"eval_{name}")
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)

@@ -10,10 +10,10 @@ Per track (`evaluate_track`), in the same run and from the same standing starts 
 - the reference: the raceline driver alone (pure pursuit of the raceline at the raceline's
   speed profile clipped to the ego's speed cap), its flying lap.
 
-Drivers (`Driver`): "policy" (deterministic mean action of a trained policy by default,
-sampled with stochastic=True), "pure_pursuit" (raceline pure pursuit at `speed` m/s),
-"follow_the_gap" (LiDAR gap follower, `speed` m/s maximum), "raceline" (the reference,
-`speed` = the speed cap). Opponent spec "self": the ego's own driver drives car 1 too.
+Drivers: `Driver("policy")` (deterministic mean action of a trained policy by default, sampled
+with stochastic=True), `Driver("raceline", cap)` (the reference), and the env's scripted
+drivers (`jaxrace.env.drivers.ScriptedDriver`: pure pursuit, follow-the-gap) as opponents or
+baseline egos. Opponent spec "self": the ego's own driver drives car 1 too.
 
 The closed loop (`run_closed_loop`) steps a small batch host-side and builds the ego's
 observation with the car's own `jaxrace.car.ObservationBuilder`, from the true opponent state
@@ -61,21 +61,23 @@ __all__ = [
     "solo_horizon",
 ]
 
-DRIVER_KINDS = ("policy", "pure_pursuit", "follow_the_gap", "raceline")
+DRIVER_KINDS = ("policy", "raceline")
 
 
 @dataclasses.dataclass(frozen=True)
 class Driver:
-    """Who drives a car. kind: one of DRIVER_KINDS; speed: m/s (pure-pursuit target,
-    follow-the-gap maximum, raceline speed cap); lookahead: m (pure pursuit)."""
+    """The evaluator's own drivers: "policy" (the evaluated policy) or "raceline" (the
+    reference: pure pursuit with `lookahead` m at the raceline's speed profile clipped to
+    `speed` m/s). Scripted opponents / baselines are `jaxrace.env.drivers.ScriptedDriver`s."""
 
     kind: str
-    speed: float = 1.5
+    speed: float = 3.0
     lookahead: float = 0.6
 
     def __post_init__(self):
         if self.kind not in DRIVER_KINDS:
-            raise ValueError(f"unknown driver kind {self.kind!r}; choose from {DRIVER_KINDS}")
+            raise ValueError(f"unknown driver kind {self.kind!r}; choose from {DRIVER_KINDS} "
+                             f"(scripted drivers: jaxrace.env.drivers.parse_driver)")
         if not (self.speed > 0 and math.isfinite(self.speed)):
             raise ValueError(f"driver speed must be a positive number (m/s), got {self.speed}")
         if not self.lookahead > 0:
@@ -86,20 +88,11 @@ class Driver:
         return "policy" if self.kind == "policy" else f"{self.kind}:{self.speed:g}"
 
 
-def parse_opponent(spec: str) -> Driver | None:
-    """"self" -> None (the ego's driver); "pure_pursuit[:SPEED]" / "follow_the_gap[:SPEED]"."""
+def parse_opponent(spec: str):
+    """"self" -> None (the ego's driver drives car 1 too); else a scripted driver
+    (`jaxrace.env.drivers.parse_driver`: "pure_pursuit:SPEED[:OFFSET]", "follow_the_gap:SPEED")."""
     spec = spec.strip()
-    if spec == "self":
-        return None
-    kind, _, sp = spec.partition(":")
-    if kind not in ("pure_pursuit", "follow_the_gap"):
-        raise ValueError(f"bad opponent {spec!r}: use 'self', 'pure_pursuit:SPEED' or "
-                         "'follow_the_gap:SPEED' (SPEED in m/s)")
-    try:
-        speed = float(sp) if sp else 1.5
-    except ValueError:
-        raise ValueError(f"bad opponent speed in {spec!r} (expected m/s, e.g. 1.5)") from None
-    return Driver(kind, speed)
+    return None if spec == "self" else drivers.parse_driver(spec)
 
 
 # ------------------------------------------------------------------------------ env
@@ -160,17 +153,14 @@ def _raceline_action(state, envp: EnvParams, i: int, lookahead: float, cap):
     return drivers.pure_pursuit(state, envp, lookahead, v)[i]
 
 
-def _action(driver: Driver, i: int, state, obs_i, envp, act, pparams, key):
+def _action(driver, i: int, state, obs_i, envp, act, pparams, key):
     if driver.kind == "policy":
         if act is None:
             raise ValueError("a 'policy' driver needs a loaded policy")
         return act(pparams, obs_i, key)
-    if driver.kind == "pure_pursuit":
-        return drivers.pure_pursuit(state, envp, driver.lookahead, driver.speed)[i]
     if driver.kind == "raceline":
         return _raceline_action(state, envp, i, driver.lookahead, driver.speed)
-    return drivers.follow_the_gap(obs_i, envp, speed_max=driver.speed,
-                                  speed_min=min(0.5, driver.speed))
+    return drivers.scripted_actions(driver, state, state.last_obs, envp)[i]
 
 
 def _actions(ego, opp, state, obs0, envp, act, pparams, key, num_agents: int):
