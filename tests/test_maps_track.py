@@ -163,7 +163,8 @@ def test_stack_and_lookup(tmp_path):
     tds = [TrackData(n, m, distance_field(m), line, 1.0, np.zeros((4, 4)), line)
            for n, m in (("a", m1), ("b", m2))]
     ts = stack_tracks(tds)
-    assert ts.sdf.shape == (2, 42, 82)
+    assert ts.sdf.shape == (42 * 62 + 32 * 82,)  # packed, each map with its own border
+    assert ts.sdf_shape.tolist() == [[42, 62], [32, 82]] and ts.sdf_offset.tolist() == [0, 42 * 62]
     for tid, m in enumerate((m1, m2)):
         d = distance_field(m)
         rows, cols = np.nonzero(np.ones_like(d, bool))

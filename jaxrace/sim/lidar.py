@@ -117,8 +117,8 @@ def march(
     start in the sensor's cell, looked up once. With `return_unfinished`, also the number of rays
     still running when the budget ran out (their ranges are short).
     """
-    sdf = ts.sdf.reshape(-1)
-    _, hp, wp = ts.sdf.shape
+    sdf = ts.sdf
+    hp, wp = ts.sdf_shape[track_id, 0], ts.sdf_shape[track_id, 1]
     o = ts.origin[track_id]
     inv_res = 1.0 / ts.resolution[track_id]
     c, s = jnp.cos(o[2]), jnp.sin(o[2])
@@ -128,7 +128,7 @@ def march(
     pr = (-dx * s + dy * c) * inv_res + 1.0
     dc = (dirs[:, 0] * c + dirs[:, 1] * s) * inv_res
     dr = (-dirs[:, 0] * s + dirs[:, 1] * c) * inv_res
-    base = track_id * (hp * wp)
+    base = ts.sdf_offset[track_id]
 
     def lookup(t, dc, dr):
         col = jnp.clip(jnp.floor(pc + t * dc).astype(jnp.int32), 0, wp - 1)
@@ -230,8 +230,8 @@ def scan(
         from jaxrace.sim import native
 
         sensor = jnp.concatenate([origin, pose[2:3]])
-        r, left = native.march_scans(ts.sdf, ts.origin, ts.resolution, track_id, sensor,
-                                     jnp.asarray(_beam_table(spec)), max_range, spec.angle_table)
+        r, left = native.march_scans(ts, track_id, sensor, jnp.asarray(_beam_table(spec)),
+                                     max_range, spec.angle_table)
     else:
         r, left = march(ts, track_id, origin, dirs, max_range, spec.iterations,
                         spec.refine_iterations, int(np.ceil(spec.refine_fraction * spec.beams)),

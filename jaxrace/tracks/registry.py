@@ -4,9 +4,11 @@ A `TrackSet` always carries a leading track axis T (T = 1 for a single track). J
 slices the big arrays per env (that would copy a whole map per env under vmap); it indexes them
 with a per-env `track_id` instead:
 
-- `sdf` (T, H+2, W+2) float32: the map's distance field (m) with a one-cell border of zeros, so a
-  point outside the map reads as an obstacle after a single index clamp. Maps smaller than the
-  batch's largest are padded with zeros (obstacle) at the top/right.
+- `sdf` (total cells,) float32: every track's distance field (m) with a one-cell border of zeros,
+  packed back to back (no padding to the largest map). Track k's (h, w) = `sdf_shape[k]` grid
+  (border included) starts at `sdf_offset[k]`, row-major, so cell (row, col) is
+  `sdf[sdf_offset[k] + row * w + col]`; a point outside the map is clamped to the track's own
+  border cells and reads as an obstacle.
 - raceline arrays (T, N, ...): the reference line resampled to N points evenly spaced in arc
   length (spacing `ds` = lap length / N differs per track), so tracks of any length stack.
 
@@ -55,6 +57,7 @@ __all__ = [
 TRACKS_DIR = Path(str(resources.files("jaxrace.tracks") / "data"))  # shipped tracks (package data)
 DEFAULT_TRACK = "default"
 DEFAULT_NUM_POINTS = 1024
+MAX_PACKED_CELLS = int(np.iinfo(np.int32).max)  # a TrackSet's cells: int32 flat indices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,9 +85,12 @@ class TrackData:
 
 @struct.dataclass
 class TrackSet:
-    """T tracks stacked for jitted code. All fields are device arrays with a leading T axis."""
+    """T tracks stacked for jitted code: the distance fields packed into one flat buffer (see the
+    module doc), every other field a device array with a leading T axis."""
 
-    sdf: jax.Array  # (T, H+2, W+2) float32 distance field with zero border (m)
+    sdf: jax.Array  # (total cells,) float32 packed distance fields with zero borders (m)
+    sdf_offset: jax.Array  # (T,) int32 start of each track's grid in `sdf`
+    sdf_shape: jax.Array  # (T, 2) int32 [h, w] of each track's grid, border included (cells)
     resolution: jax.Array  # (T,) m per cell
     origin: jax.Array  # (T, 3) map origin [x, y, yaw] (m, m, rad)
     line_xy: jax.Array  # (T, N, 2) raceline points (m)
@@ -96,7 +102,13 @@ class TrackSet:
 
     @property
     def num_tracks(self) -> int:
-        return self.sdf.shape[0]
+        return self.sdf_offset.shape[0]
+
+    def sdf_grid(self, k: int) -> np.ndarray:
+        """Host copy (h, w) of track k's distance field, zero border included (m)."""
+        off = int(self.sdf_offset[k])
+        h, w = (int(v) for v in self.sdf_shape[k])
+        return np.asarray(self.sdf[off : off + h * w]).reshape(h, w)
 
     @property
     def num_points(self) -> int:
@@ -235,21 +247,29 @@ def load_track(
 
 
 def stack_tracks(tracks: Sequence[TrackData]) -> TrackSet:
-    """Stack host tracks into one device TrackSet, padding maps to a common size."""
+    """Stack host tracks into one device TrackSet, their distance fields packed back to back
+    (each with its one-cell zero border; no padding to the largest map)."""
     if not tracks:
         raise ValueError("stack_tracks needs at least one track")
     ns = {t.line.shape[0] for t in tracks}
     if len(ns) != 1:
         raise ValueError(f"all tracks need the same num_points, got {sorted(ns)}")
-    hmax = max(t.sdf.shape[0] for t in tracks) + 2
-    wmax = max(t.sdf.shape[1] for t in tracks) + 2
-    sdf = np.zeros((len(tracks), hmax, wmax), np.float32)
-    for i, t in enumerate(tracks):
-        h, w = t.sdf.shape
-        sdf[i, 1 : h + 1, 1 : w + 1] = t.sdf
+    shapes = np.array([[t.sdf.shape[0] + 2, t.sdf.shape[1] + 2] for t in tracks], np.int64)
+    sizes = shapes[:, 0] * shapes[:, 1]
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    total = int(sizes.sum())
+    if total > MAX_PACKED_CELLS:
+        raise MapError(f"{len(tracks)} tracks hold {total} distance-field cells, more than the "
+                       f"{MAX_PACKED_CELLS} an int32 index reaches; stack fewer or coarser maps")
+    sdf = np.zeros(total, np.float32)
+    for t, off, (hp, wp) in zip(tracks, offsets, shapes):
+        grid = sdf[off : off + hp * wp].reshape(hp, wp)
+        grid[1:-1, 1:-1] = t.sdf
     line = np.stack([t.line for t in tracks]).astype(np.float32)
     return TrackSet(
         sdf=jnp.asarray(sdf),
+        sdf_offset=jnp.asarray(offsets, jnp.int32),
+        sdf_shape=jnp.asarray(shapes, jnp.int32),
         resolution=jnp.asarray([t.map.resolution for t in tracks], jnp.float32),
         origin=jnp.asarray([t.map.origin for t in tracks], jnp.float32),
         line_xy=jnp.asarray(line[..., 1:3]),
@@ -277,11 +297,10 @@ def load_trackset(
 
 
 def cell_index(ts: TrackSet, track_id: jax.Array, xy: jax.Array) -> jax.Array:
-    """Flat index into `ts.sdf` of the cell holding world points xy (..., 2); nearest cell.
-
-    Points outside the map land in the zero border, so they read as obstacles.
-    """
-    _, hp, wp = ts.sdf.shape
+    """Flat index into `ts.sdf` of the cell holding world points xy (..., 2) of track `track_id`;
+    nearest cell. Points outside the map are clamped to the track's own zero border, so they
+    read as obstacles."""
+    hp, wp = ts.sdf_shape[track_id, 0], ts.sdf_shape[track_id, 1]
     o = ts.origin[track_id]
     inv_res = 1.0 / ts.resolution[track_id]
     c, s = jnp.cos(o[2]), jnp.sin(o[2])
@@ -291,10 +310,9 @@ def cell_index(ts: TrackSet, track_id: jax.Array, xy: jax.Array) -> jax.Array:
     v = (-dx * s + dy * c) * inv_res
     col = jnp.clip(jnp.floor(u).astype(jnp.int32) + 1, 0, wp - 1)
     row = jnp.clip(jnp.floor(v).astype(jnp.int32) + 1, 0, hp - 1)
-    return (track_id * hp + row) * wp + col
+    return ts.sdf_offset[track_id] + row * wp + col
 
 
 def distance_at(ts: TrackSet, track_id: jax.Array, xy: jax.Array) -> jax.Array:
     """Distance field (m) at world points xy (..., 2) of track `track_id` (nearest cell)."""
-    idx = cell_index(ts, track_id, xy)
-    return jnp.take(ts.sdf.reshape(-1), idx, mode="clip")
+    return jnp.take(ts.sdf, cell_index(ts, track_id, xy), mode="clip")

@@ -89,24 +89,30 @@ def _threads() -> int:
     return int(os.environ.get("JAXRACE_LIDAR_THREADS", os.cpu_count() or 1))
 
 
-def _call_flat(sdf, origin, res, tid, sensor, table, max_range: float, angle_table: int):
+def _call_flat(sdf, offset, shape, origin, res, tid, sensor, table, max_range: float,
+               angle_table: int):
     n, b = tid.shape[0], table.shape[0]
     call = jax.ffi.ffi_call(
         _TARGET, (jax.ShapeDtypeStruct((n, b), jnp.float32), jax.ShapeDtypeStruct((), jnp.int32)),
         vmap_method="sequential")
-    return call(sdf, origin, res, tid, sensor, table, max_range=np.float32(max_range),
-                threads=np.int64(_threads()), angle_table=np.int64(angle_table))
+    return call(sdf, offset, shape, origin, res, tid, sensor, table,
+                max_range=np.float32(max_range), threads=np.int64(_threads()),
+                angle_table=np.int64(angle_table))
 
 
-def march_scans(sdf, origin, res, track_id, sensor, table, max_range: float, angle_table: int = 0):
-    """Ranges (..., B) m for sensor poses (..., 3) on tracks track_id (...), and the number of
-    rays that hit the kernel's safety cap (0 in practice). table: (B, 3) [cos, sin, angle] of
-    the beam angles relative to the sensor heading; angle_table > 0 quantises the directions as
-    f1tenth_gym does (parity only). Works under any nesting of jax.vmap."""
-    return _batched(float(max_range), int(angle_table))(sdf, origin, res, track_id, sensor, table)
+def march_scans(ts, track_id, sensor, table, max_range: float, angle_table: int = 0):
+    """Ranges (..., B) m for sensor poses (..., 3) on tracks track_id (...) of the TrackSet `ts`
+    (its packed distance fields, see `jaxrace.tracks.registry`), and the number of rays that
+    hit the kernel's safety cap (0 in practice). table: (B, 3) [cos, sin, angle] of the beam
+    angles relative to the sensor heading; angle_table > 0 quantises the directions as
+    f1tenth_gym does (parity only). Works under any nesting of jax.vmap (over poses and track
+    ids; the TrackSet and the table are shared by the whole batch)."""
+    return _batched(float(max_range), int(angle_table))(
+        ts.sdf, ts.sdf_offset, ts.sdf_shape, ts.origin, ts.resolution, track_id, sensor, table)
 
 
 _FNS: dict = {}
+_SHARED = (0, 1, 2, 3, 4, 7)  # sdf, offset, shape, origin, resolution, table: never batched
 
 
 def _batched(max_range: float, angle_table: int):
@@ -114,23 +120,24 @@ def _batched(max_range: float, angle_table: int):
         return _FNS[max_range, angle_table]
 
     @jax.custom_batching.custom_vmap
-    def fn(sdf, origin, res, track_id, sensor, table):
+    def fn(sdf, offset, shape, origin, res, track_id, sensor, table):
         flat_tid = jnp.broadcast_to(track_id, sensor.shape[:-1]).reshape(-1).astype(jnp.int32)
         flat_pose = sensor.reshape(-1, 3).astype(jnp.float32)
-        r, left = _call_flat(sdf, origin, res, flat_tid, flat_pose, table, max_range,
-                             angle_table)
+        r, left = _call_flat(sdf, offset.astype(jnp.int32), shape.astype(jnp.int32), origin, res,
+                             flat_tid, flat_pose, table, max_range, angle_table)
         return r.reshape(sensor.shape[:-1] + (table.shape[0],)), left
 
     @fn.def_vmap
-    def rule(axis_size, in_batched, sdf, origin, res, track_id, sensor, table):
-        if any(in_batched[i] for i in (0, 1, 2, 5)):
-            raise NotImplementedError("the native marcher batches poses and track ids only")
-        if not in_batched[3]:
+    def rule(axis_size, in_batched, sdf, offset, shape, origin, res, track_id, sensor, table):
+        if any(in_batched[i] for i in _SHARED):
+            raise NotImplementedError("the native marcher batches poses and track ids only "
+                                      "(one TrackSet and beam table for the whole batch)")
+        if not in_batched[5]:
             track_id = jnp.broadcast_to(track_id, (axis_size,) + track_id.shape)
-        if not in_batched[4]:
+        if not in_batched[6]:
             sensor = jnp.broadcast_to(sensor, (axis_size,) + sensor.shape)
         track_id = jnp.broadcast_to(track_id, sensor.shape[:-1])
-        return fn(sdf, origin, res, track_id, sensor, table), (True, False)
+        return fn(sdf, offset, shape, origin, res, track_id, sensor, table), (True, False)
 
     _FNS[max_range, angle_table] = fn
     return fn

@@ -1,10 +1,12 @@
 // Sphere tracing over a distance field with f1tenth_gym's exact early exit, for a flat batch of
 // scans, on the CPU threads XLA gives it. Called through jax.ffi by jaxrace.sim.native.
 //
-// Inputs: sdf (T, H, W) metres (0 at obstacles and on the one-cell border); map origin (T, 3)
-// [x, y, yaw]; resolution (T,) m/cell; track id (N,); sensor (N, 3) [x, y, yaw] world; beam
-// table (B, 3) [cos, sin, angle] of the beam angles (angle_table > 0: f1tenth_gym's quantised
-// directions, recomputed per scan from the angle, as its parity fixtures were made). Output: ranges (N, B) metres, clipped to max_range.
+// Inputs: sdf (S,) metres, every track's (h, w) grid (0 at obstacles and on its one-cell border)
+// packed back to back; offset (T,) start of track k's grid in sdf; shape (T, 2) its [h, w]; map
+// origin (T, 3) [x, y, yaw]; resolution (T,) m/cell; track id (N,); sensor (N, 3) [x, y, yaw]
+// world; beam table (B, 3) [cos, sin, angle] of the beam angles (angle_table > 0: f1tenth_gym's
+// quantised directions, recomputed per scan from the angle, as its parity fixtures were made).
+// Output: ranges (N, B) metres, clipped to max_range.
 // Each ray steps t += sdf(cell(t)) until the field reads 0 or t >= max_range (no step budget).
 #include <algorithm>
 #include <cmath>
@@ -34,15 +36,15 @@ inline float Lookup(const Map& m, float pc, float pr, float dc, float dr, float 
   return m.sdf[row * m.w + col];
 }
 
-void MarchScans(const float* sdf, const float* origin, const float* res, const int32_t* tid,
-                const float* sensor, const float* table, float* out, int64_t t_count,
-                int64_t h, int64_t w, int64_t b, float max_range, int64_t quant,
-                int64_t lo, int64_t hi, int64_t* unfinished) {
+void MarchScans(const float* sdf, const int32_t* offset, const int32_t* shape,
+                const float* origin, const float* res, const int32_t* tid, const float* sensor,
+                const float* table, float* out, int64_t t_count, int64_t b, float max_range,
+                int64_t quant, int64_t lo, int64_t hi, int64_t* unfinished) {
   int64_t left = 0;
   for (int64_t n = lo; n < hi; ++n) {
     int64_t k = std::min<int64_t>(std::max<int64_t>(tid[n], 0), t_count - 1);
-    Map m{sdf + k * h * w, h, w, origin[3 * k], origin[3 * k + 1], std::cos(origin[3 * k + 2]),
-          std::sin(origin[3 * k + 2]), 1.0f / res[k]};
+    Map m{sdf + offset[k], shape[2 * k], shape[2 * k + 1], origin[3 * k], origin[3 * k + 1],
+          std::cos(origin[3 * k + 2]), std::sin(origin[3 * k + 2]), 1.0f / res[k]};
     float dx = sensor[3 * n] - m.ox, dy = sensor[3 * n + 1] - m.oy;
     float pc = (dx * m.c + dy * m.s) * m.inv_res + 1.0f;
     float pr = (-dx * m.s + dy * m.c) * m.inv_res + 1.0f;
@@ -90,13 +92,26 @@ void MarchScans(const float* sdf, const float* origin, const float* res, const i
   *unfinished = left;
 }
 
-ffi::Error MarchImpl(ffi::Buffer<ffi::F32> sdf, ffi::Buffer<ffi::F32> origin,
+ffi::Error MarchImpl(ffi::Buffer<ffi::F32> sdf, ffi::Buffer<ffi::S32> offset,
+                     ffi::Buffer<ffi::S32> shape, ffi::Buffer<ffi::F32> origin,
                      ffi::Buffer<ffi::F32> res, ffi::Buffer<ffi::S32> tid,
                      ffi::Buffer<ffi::F32> sensor, ffi::Buffer<ffi::F32> table,
                      ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::S32> unfinished,
                      float max_range, int64_t threads, int64_t angle_table) {
-  auto sd = sdf.dimensions();
-  if (sd.size() != 3) return ffi::Error::InvalidArgument("sdf must be (T, H, W)");
+  int64_t cells = static_cast<int64_t>(sdf.element_count());
+  int64_t t_count = static_cast<int64_t>(offset.element_count());
+  if (t_count < 1 || static_cast<int64_t>(shape.element_count()) != 2 * t_count ||
+      static_cast<int64_t>(origin.element_count()) != 3 * t_count ||
+      static_cast<int64_t>(res.element_count()) != t_count)
+    return ffi::Error::InvalidArgument(
+        "need offset (T,), shape (T, 2), origin (T, 3) and resolution (T,) with T >= 1");
+  const int32_t* off = offset.typed_data();
+  const int32_t* shp = shape.typed_data();
+  for (int64_t k = 0; k < t_count; ++k) {
+    int64_t h = shp[2 * k], w = shp[2 * k + 1];
+    if (off[k] < 0 || h < 1 || w < 1 || off[k] + h * w > cells)
+      return ffi::Error::InvalidArgument("a track's grid (offset, shape) lies outside the sdf");
+  }
   int64_t n = static_cast<int64_t>(tid.element_count());
   int64_t b = static_cast<int64_t>(table.element_count() / 3);
   if (static_cast<int64_t>(sensor.element_count()) != 3 * n ||
@@ -107,9 +122,9 @@ ffi::Error MarchImpl(ffi::Buffer<ffi::F32> sdf, ffi::Buffer<ffi::F32> origin,
   std::vector<int64_t> left(nt, 0);
   auto run = [&](int64_t i) {
     int64_t lo = n * i / nt, hi = n * (i + 1) / nt;
-    MarchScans(sdf.typed_data(), origin.typed_data(), res.typed_data(), tid.typed_data(),
-               sensor.typed_data(), table.typed_data(), out->typed_data(), sd[0], sd[1], sd[2],
-               b, max_range, angle_table, lo, hi, &left[i]);
+    MarchScans(sdf.typed_data(), off, shp, origin.typed_data(), res.typed_data(),
+               tid.typed_data(), sensor.typed_data(), table.typed_data(), out->typed_data(),
+               t_count, b, max_range, angle_table, lo, hi, &left[i]);
   };
   if (nt == 1) {
     run(0);
@@ -130,6 +145,8 @@ ffi::Error MarchImpl(ffi::Buffer<ffi::F32> sdf, ffi::Buffer<ffi::F32> origin,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxraceMarch, MarchImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
