@@ -16,17 +16,25 @@ from jaxrace.tracks.registry import TrackData, load_trackset, stack_tracks
 FIXTURES = ["scan_Spielberg_map", "scan_berlin", "scan_columbia", "scan_skirk"]
 
 
+@pytest.mark.parametrize("backend", ["jax", "native"])
 @pytest.mark.parametrize("name", FIXTURES)
-def test_scan_parity_with_f1tenth_gym(name):
+def test_scan_parity_with_f1tenth_gym(name, backend):
+    if backend == "native":
+        _native_or_skip()
     fx = np.load(shared_path("reference", "fixtures", f"{name}.npz"))
     root = shared_path()
     res = yaml.safe_load((root / str(fx["map_yaml"])).read_text())["resolution"]
-    r = lidar.scan_poses(root / str(fx["map_yaml"]), fx["poses"], fx["opp_poses"],
-                         int(fx["num_beams"]), float(fx["fov"]), float(fx["max_range"]))
+    r, unfinished = lidar.scan_poses(root / str(fx["map_yaml"]), fx["poses"], fx["opp_poses"],
+                                     int(fx["num_beams"]), float(fx["fov"]),
+                                     float(fx["max_range"]), backend=backend,
+                                     return_unfinished=True)
     err = np.abs(r - fx["ranges"])
     within1, within2 = (err <= res).mean(), (err <= 2 * res).mean()
-    print(f"{name}: within 1 cell {within1:.4f}, within 2 cells {within2:.4f}")
+    print(f"{name} {backend}: within 1 cell {within1:.4f}, within 2 cells {within2:.4f}, "
+          f"unfinished rays {unfinished}")
     assert within1 >= 0.95 and within2 >= 0.99
+    if backend == "native":
+        assert unfinished == 0  # the exact early-exit loop leaves no ray short
 
 
 def _room(size=10.0, res=0.05):
