@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from jaxrace.cli import sweep as sweep_cli
 from jaxrace.cli import train as train_cli
 from jaxrace.cli._errors import cli_main, is_project_error
 from jaxrace.train import checkpoint as ckpt
@@ -171,11 +172,12 @@ def test_print_config_and_config_file(tmp_path, capsys):
     assert train_cli.main(["--config", str(tmp_path), "--preset", "test"]) == 2
 
 
-def test_help_lists_every_option(capsys):
+@pytest.mark.parametrize("cli", [train_cli, sweep_cli])
+def test_help_lists_every_option(cli, capsys):
     with pytest.raises(SystemExit):
-        train_cli.main(["--help"])
+        cli.main(["--help"])
     text = capsys.readouterr().out
-    for action in train_cli.build_parser()._actions:
+    for action in cli.build_parser()._actions:
         for opt in action.option_strings:
             assert opt in text
 
@@ -200,3 +202,26 @@ def test_budgeted_run_resumed_stops_where_it_ended(tmp_path):
     r3 = _last_json(_train("--resume", run, "--no-plot", "--set", "num_updates=2"))
     assert r3["updates"] == 2 and r3["planned_updates"] == 2
     assert len(runs.read_rows(run / "metrics.csv")) == 2
+
+
+def test_keep_last_and_best(tmp_path):
+    import numpy as np
+    from flax import struct
+
+    @struct.dataclass
+    class S:
+        w: np.ndarray
+        update: np.ndarray
+
+    cfg = Config.preset("test")
+    ck = tmp_path / "checkpoint"
+    for u, score in zip(range(1, 6), (0.1, 0.5, 0.3, float("nan"), 0.4)):
+        ckpt.save_checkpoint(ck, S(np.full(3, u, np.float32), np.int32(u)), cfg)
+        ckpt.keep_checkpoints(ck, keep_last=2, score=score, metric="pp_ahead")
+    snaps = sorted(p.name for p in (tmp_path / "checkpoints").glob("update_*"))
+    assert snaps == ["update_0000004", "update_0000005"]
+    best = ckpt.load_meta(tmp_path / "checkpoints" / "best")
+    assert best["update"] == 2 and best["best_score"] == 0.5 and best["best_metric"] == "pp_ahead"
+    # lower is better (e.g. collisions): the smallest score wins
+    ckpt.keep_checkpoints(ck, score=0.05, metric="collisions", higher_is_better=False)
+    assert ckpt.load_meta(tmp_path / "checkpoints" / "best")["update"] == 5

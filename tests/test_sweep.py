@@ -1,9 +1,12 @@
-"""Sweeps: a grid of 2 settings x 2 seeds is one vmapped program giving 4 distinct runs."""
+"""Sweeps: a grid of 2 settings x 2 seeds is one vmapped program giving 4 distinct runs; every
+run a normal run folder; a restarted sweep skips finished runs; ranking by a named metric; the
+run axis split over 2 (forced CPU) devices."""
 
 from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,8 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxrace.train import checkpoint as ckpt
+from jaxrace.train import runs
 from jaxrace.train.config import Config, ConfigError, enable_compilation_cache
-from jaxrace.train.sweep import grid_settings, parse_grid, run_sweep, write_results
+from jaxrace.train.sweep import (
+    grid_settings,
+    parse_grid,
+    rank_settings,
+    run_sweep,
+    write_results,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 GRID = ["lr=1e-4,2e-3"]
@@ -35,7 +46,8 @@ def test_parse_grid():
 def test_sweep_two_settings_two_seeds(tmp_path):
     enable_compilation_cache()
     cfg = Config.preset("test", **OVER)
-    res = run_sweep(cfg, grid_settings(parse_grid(GRID)), num_seeds=2, progress=False)
+    res = run_sweep(cfg, grid_settings(parse_grid(GRID)), num_seeds=2, progress=False,
+                    batch_size=2)  # the programs of the CLI test below (compilation cache)
     assert res.metrics["loss"].shape == (2, 2, cfg.num_updates)
     assert np.isfinite(res.metrics["loss"]).all()
     k = res.final_params["params"]["actor_0"]["kernel"]  # (settings, seeds, in, out)
@@ -54,19 +66,131 @@ def test_sweep_two_settings_two_seeds(tmp_path):
     assert len(doc["runs"]) == 4 and len(paths["png"]) == 2
 
 
-def test_sweep_script(tmp_path):
-    """The CLI (same programs as above, so the persistent cache makes it cheap)."""
-    out = tmp_path / "sw"
-    cmd = [sys.executable, str(REPO / "scripts" / "sweep.py"), "--config", "test", "--grid",
-           *GRID, "--seeds", "2", "--out", str(out), "--no-progress", "--set",
+def test_rank_settings():
+    rows = [{"setting": 0, "final_pp_ahead_mean": 0.5, "final_collisions_mean": 0.3,
+             "final_return_mean": 9.0},
+            {"setting": 1, "final_pp_ahead_mean": 0.5, "final_collisions_mean": 0.1,
+             "final_return_mean": 1.0},
+            {"setting": 2, "final_pp_ahead_mean": float("nan"), "final_collisions_mean": 0.0,
+             "final_return_mean": 5.0},
+            {"setting": 3, "final_pp_ahead_mean": 0.7, "final_collisions_mean": 0.9,
+             "final_return_mean": 2.0}]
+    order = lambda *a, **k: [r["setting"] for r in rank_settings(rows, *a, **k)]
+    assert order("pp_ahead") == [3, 1, 0, 2]  # ties broken by fewer collisions, NaN last
+    assert order("collisions") == [2, 1, 0, 3]  # lower is better
+    assert order("return", swept_keys=["lr"]) == [0, 2, 3, 1]
+    with pytest.raises(ConfigError, match="reward weights are swept"):
+        rank_settings(rows, "return", swept_keys=["rew_collision"])
+    with pytest.raises(ConfigError, match="no such metric"):
+        rank_settings(rows, "speed")
+
+
+def _sweep(out, *extra):
+    cmd = [sys.executable, "-m", "jaxrace.cli.sweep", "--preset", "test", "--grid", *GRID,
+           "--seeds", "2", "--out", str(out), "--no-progress", *extra, "--set",
            *(f"{k}={v}" for k, v in OVER.items())]
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300, check=False)
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600,
+                          check=False)
+
+
+def test_sweep_script_interrupted_and_resumed(tmp_path):
+    """A 2x2 sweep stopped after its first batch of two runs resumes and trains the other two;
+    every run is a run folder the trainer can resume; results, ranking and plots at the end."""
+    out = tmp_path / "sw"
+    p = _sweep(out, "--batch", "2", "--max-batches", "1")
     assert p.returncode == 0, p.stderr[-3000:]
     r = json.loads(p.stdout.strip().splitlines()[-1])
-    assert r["runs"] == 4 and Path(r["csv"]).is_file() and Path(r["json"]).is_file()
-    assert all(Path(x).is_file() for x in r["png"])
-    bad = subprocess.run([sys.executable, str(REPO / "scripts" / "sweep.py"), "--config", "test",
-                          "--grid", "hidden=8,16", "--out", str(out)], capture_output=True,
+    assert (r["trained"], r["skipped"], r["pending"]) == (2, 0, 2)
+    assert not (out / "results.json").exists()
+    done = [Path(f) for f in r["run_folders"][:2]]
+    stamps = {f: (f / "checkpoint" / "meta.json").read_bytes() for f in done}
+    p = _sweep(out, "--batch", "2")
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert (r["trained"], r["skipped"], r["pending"]) == (2, 2, 0)
+    assert all((f / "checkpoint" / "meta.json").read_bytes() == stamps[f] for f in done)
+    assert r["rank_by"] == "pp_ahead" and sorted(r["ranking"]) == [0, 1]
+    assert r["best"]["run_folders"] and Path(r["comparison"]).is_file()
+    assert Path(r["csv"]).is_file() and all(Path(x).is_file() for x in r["png"])
+    doc = json.loads(Path(r["json"]).read_text())
+    assert len(doc["runs"]) == 4 and all(Path(x["folder"]).is_dir() for x in doc["runs"])
+    for folder in r["run_folders"]:  # a normal run folder: config, checkpoint, metrics
+        folder = Path(folder)
+        cfg = Config.from_dict(json.loads((folder / "config.json").read_text()))
+        meta = ckpt.load_meta(folder / "checkpoint")
+        assert Config.from_dict(meta["config"]) == cfg and meta["update"] == OVER["num_updates"]
+        assert len(runs.read_rows(folder / "metrics.csv")) == OVER["num_updates"]
+        assert folder.name == f"lr={cfg.lr:g}_seed{cfg.seed}"
+    # a different grid into the same folder is refused; ranking by return over reward weights
+    bad = subprocess.run([sys.executable, "-m", "jaxrace.cli.sweep", "--preset", "test",
+                          "--grid", "lr=1e-4", "--out", str(out)], capture_output=True,
                          text=True, cwd=REPO, timeout=300, check=False)
-    assert bad.returncode == 2 and "cannot sweep 'hidden'" in bad.stderr
+    assert bad.returncode == 2 and "holds a different sweep" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "jaxrace.cli.sweep", "--preset", "test",
+                          "--grid", "rew.collision=-5,-10", "--rank-by", "return", "--out",
+                          str(tmp_path / "o")], capture_output=True, text=True, cwd=REPO,
+                         timeout=300, check=False)
+    assert bad.returncode == 2 and "reward weights are swept" in bad.stderr
+    assert "Traceback" not in bad.stderr
 
+
+_TWO_DEVICES = r"""
+import json, jax, numpy as np
+from jaxrace.train.config import Config, enable_compilation_cache
+from jaxrace.train.sweep import run_sweep
+enable_compilation_cache()
+cfg = Config(track=("default",), num_envs=8, num_steps=8, num_updates=2, num_minibatches=2,
+             update_epochs=1, hidden=(32, 32), max_time=4.0, chunk_updates=2,
+             pursuit_frac=0.25, pool_frac=0.25, pool_size=2, pool_every=1)
+settings = [{"lr": 1e-4}, {"lr": 2e-3}, {"lr": 5e-4}]  # 3 runs: padded to 4 over 2 devices
+two = run_sweep(cfg, settings, 1, progress=False, devices=2)
+k = np.asarray(two.final_params["params"]["actor_0"]["kernel"]).reshape(3, -1)
+print(json.dumps({"devices": len(jax.devices()), "placed": two.devices_used,
+                  "shape": list(two.metrics["loss"].shape),
+                  "finite": bool(np.isfinite(two.metrics["loss"]).all()),
+                  "lr": two.metrics["lr"][:, 0, 0].tolist(),
+                  "distinct": len({row.tobytes() for row in k})}))
+"""
+
+
+def test_sweep_split_over_two_devices():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", _TWO_DEVICES], capture_output=True, text=True,
+                       env=env, cwd=REPO, timeout=600, check=False)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert r["devices"] == 2 and r["placed"] == 2 and r["shape"] == [3, 1, 2] and r["finite"]
+    # each run kept its own setting on its device (the annealed lr scales with the setting's)
+    lr = np.asarray(r["lr"])
+    np.testing.assert_allclose(lr / lr[0], [1.0, 20.0, 5.0], rtol=1e-5)
+    assert r["distinct"] == 3
+
+
+def test_rank_by_evaluation_metrics(tmp_path):
+    """--eval's per-run metrics (here cached eval.json files) are averaged over seeds and rank
+    with the evaluator's orientation: overtake_success first, fewer collisions break ties."""
+    from types import SimpleNamespace
+
+    from jaxrace.cli.sweep import _evaluate_runs
+    from jaxrace.eval.metrics import RANK_METRICS
+
+    folders = [[tmp_path / f"s{i}_seed{j}" for j in range(2)] for i in range(3)]
+    succ = [(0.5, 0.5), (0.25, 0.75), (0.5, None)]
+    coll = [(0.2, 0.4), (0.1, 0.1), (0.0, 0.0)]
+    req = {"episodes": 8, "opponent": "pure_pursuit:1.5"}
+    for i, row in enumerate(folders):
+        for j, f in enumerate(row):
+            f.mkdir()
+            (f / "eval.json").write_text(json.dumps({"request": req, "metrics": {
+                "overtake_success": succ[i][j], "collision_rate": coll[i][j]}}))
+    res = SimpleNamespace(folders=[[str(f) for f in row] for row in folders])
+    rows, per_run = _evaluate_runs(res, 8, "pure_pursuit:1.5", ("overtake_success",
+                                                                 "collision_rate"))
+    assert rows[0]["final_overtake_success_mean"] == 0.5
+    assert rows[1]["final_overtake_success_std"] == 0.25
+    assert rows[2]["final_overtake_success_mean"] == 0.5  # None (no value) left out
+    assert np.isnan(per_run[5]["final_overtake_success"])
+    rows = [{"setting": i, **r} for i, r in enumerate(rows)]
+    ranked = rank_settings(rows, "overtake_success", "collision_rate", orientation=RANK_METRICS)
+    assert [r["setting"] for r in ranked] == [2, 1, 0]

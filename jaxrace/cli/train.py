@@ -17,7 +17,8 @@ file keeps a second writer out) and config.json written. After each chunk one ro
 appended to DIR/metrics.csv (and sent to TensorBoard / W&B with --log; jaxrace.train.logging),
 the tqdm bar updated and DIR/checkpoint written (atomically; --keep-last / --keep-best keep
 more in DIR/checkpoints/). DIR/curves.png is refreshed every --plot-every chunks, at the end
-and on interrupt. Optionally car 0 is evaluated at the end against a 1.5 m/s pure-pursuit car
+and on interrupt. With --eval EPISODES car 0 is evaluated at the end by the one evaluator
+(jaxrace.eval.evaluate.evaluate_params) against a pure-pursuit car (--eval-speed m/s)
 starting 2-8 m ahead. The LAST printed line is one JSON object (agent_steps_per_s, rollout_s,
 update_s, final_return, checkpoint, planned_updates, ...).
 
@@ -244,16 +245,20 @@ def _chunk_score(m: dict, metric: str) -> float | None:
 
 
 def _end_of_run_eval(args):
-    """fn(cfg, tracks, track_data, params, obs_norm) -> summary dict for --eval EPISODES."""
+    """fn(cfg, params, obs_norm) -> the one evaluator's metrics, for --eval EPISODES."""
     from jaxrace.eval.evaluate import evaluate_params
 
-    def run(cfg, tracks, track_data, params, obs_norm):
+    def run(cfg, params, obs_norm):
         return evaluate_params(cfg, params, obs_norm, episodes=args.eval,
-                               max_time=args.eval_time,
                                opponent=f"pure_pursuit:{args.eval_speed:g}",
-                               seed=cfg.seed + 12345)
+                               max_time=args.eval_time, seed=cfg.seed + 12345)
 
     return run
+
+
+def into_same_dir(resume_dir: Path, out: Path) -> bool:
+    """Whether a resume writes into the run folder it resumes from."""
+    return out.resolve() == resume_dir.parent.resolve()
 
 
 def _default_out(args, resume_dir) -> Path:
@@ -280,7 +285,7 @@ def main(argv=None) -> int:
     backends = parse_backends(args.log)
     out = _default_out(args, resume_dir)
     writer = runs.is_writer()
-    into_same = resume_dir is not None and out.resolve() == resume_dir.parent.resolve()
+    into_same = resume_dir is not None and into_same_dir(resume_dir, out)
     # checks first: the folder, the tracks, the checkpoint; nothing is written before they pass
     if writer and runs.has_run(out) and not (into_same or args.overwrite):
         runs.claim(out, resume=False, overwrite=False)  # raises RunError naming the fix
@@ -289,7 +294,7 @@ def main(argv=None) -> int:
 
     evaluate = _end_of_run_eval(args) if args.eval else None
     tracks, track_data = load_trackset(list(cfg.track))
-    ppo = PPO(cfg, tracks)
+    ppo = PPO(cfg, None if cfg.uses_track_pool else tracks)  # a pool loads its own
     t_start = time.perf_counter()
     if resume_dir:
         state, meta = ckpt.restore(resume_dir, ppo)
@@ -337,7 +342,9 @@ def main(argv=None) -> int:
 def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir, out, csv_path,
            ck_path, logger, writer, t_start, evaluate) -> int:
     agent_steps = cfg.agent_steps_per_update
-    log(f"config {args.preset or 'quick'}: {cfg.num_envs} envs x {cfg.num_agents} cars x "
+    origin = args.preset or ("resumed" if resume_dir else "from --config" if args.config
+                             else "quick")
+    log(f"config {origin}: {cfg.num_envs} envs x {cfg.num_agents} cars x "
         f"{cfg.num_steps} steps, {planned} updates, env split (scripted, pool, self) per device "
         f"{cfg.env_split()}, devices {cfg.num_devices}, processes {jax.process_count()}")
 
@@ -396,7 +403,10 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
         stop["requested"] = True
         log("\nCtrl-C: stopping after the current chunk (Ctrl-C again to stop now)")
 
+    saved = [False]  # the same in every process (a save is a collective)
+
     def save(extra=None):
+        saved[0] = True
         ckpt.save_checkpoint(ck_path, state, cfg, {"planned_updates": planned,
                                                    "wall_s": time.perf_counter() - t_start,
                                                    **(extra or {})})
@@ -436,11 +446,16 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
                 logger.write(rows)
             run_s += dt
             state, done = new_state, done + k
+            state = ppo.refresh_tracks(state)  # pool mode: the next track subset
             rows_all += rows
             chunks_done += 1
             if budget and len(rows_all) == k:  # fix the horizon from the measured speed
                 fit = runs.budget_stop(budget, time.perf_counter() - t_start, dt / k, done,
                                        planned, 90.0 if args.eval else 15.0)
+                if jax.process_count() > 1:  # every process must stop at the same update
+                    from jax.experimental import multihost_utils
+
+                    fit = int(multihost_utils.broadcast_one_to_all(np.int32(fit)))
                 if fit < planned:
                     planned = fit
                     stop_at = min(stop_at, planned)
@@ -484,8 +499,8 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
         save({"interrupted": True})
     if bar is not None:
         bar.close()
-    if not (ck_path / ckpt.META_FILE).is_file():  # e.g. non-finite in the very first chunk
-        save()
+    if not saved[0] and not (resume_dir and into_same_dir(resume_dir, out)):
+        save()  # e.g. non-finite in the very first chunk
     result = {
         "preset": args.preset, "updates": done, "agent_steps": done * agent_steps,
         "planned_updates": planned,
@@ -520,7 +535,7 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
         result.update({k: round(v, 5) for k, v in ph.items()})
     if evaluate is not None and not interrupted and nonfinite is None and writer:
         params, norm = ckpt.host_copy((state.params, state.obs_norm))
-        result["eval"] = evaluate(cfg, tracks, track_data, params, norm)
+        result["eval"] = evaluate(cfg, params, norm)
     result["wall_s"] = round(time.perf_counter() - t_start, 3)
     print(json.dumps(result), flush=True)
     if interrupted:

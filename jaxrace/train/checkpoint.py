@@ -13,7 +13,8 @@ Writes are atomic (a temporary sibling directory renamed into place), so an inte
 never destroys the previous checkpoint. Sharded states (several devices or hosts) are gathered
 to the host (`host_copy`, a collective: every process calls `save_checkpoint`) and only process
 0 writes; `restore` places the loaded arrays back on the mesh (`put_global`), on every host.
-`keep_checkpoints` adds keep-last-N snapshots and a keep-best copy beside a run's checkpoint. `restore` checks the format and observation versions and
+`keep_checkpoints` adds keep-last-N snapshots and a keep-best copy beside a run's checkpoint.
+`restore` checks the format and observation versions and
 that the saved config matches the one given (except fields in `RESUME_MUTABLE`), raising
 CheckpointError with the differing fields; leaf shapes and dtypes are checked too.
 """

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import uuid
 from pathlib import Path
 
 from jaxrace.train.runs import append_rows
@@ -92,7 +93,7 @@ class MetricsLogger:
             import wandb
 
             id_file = self.folder / "wandb_id"
-            run_id = id_file.read_text().strip() if id_file.is_file() else wandb.util.generate_id()
+            run_id = id_file.read_text().strip() if id_file.is_file() else uuid.uuid4().hex[:8]
             id_file.write_text(run_id + "\n")
             self._wandb = wandb.init(
                 project=os.environ.get("WANDB_PROJECT", "jaxrace"), dir=str(self.folder),

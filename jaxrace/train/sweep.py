@@ -1,16 +1,26 @@
-"""Hyperparameter sweeps in ONE compiled program: vmap of the trainer over settings x seeds.
+"""Hyperparameter sweeps: vmap of the trainer over settings x seeds, split over devices.
 
     grid = parse_grid(["lr=1e-4,3e-4", "ent=0,0.01"])      # -> {"lr": [...], "ent_coef": [...]}
     settings = grid_settings(grid)                          # cartesian product, list of dicts
-    res = run_sweep(cfg, settings, num_seeds=4)             # metrics (S, seeds, updates)
-    write_results("out/", res)                              # results.csv / .json, curve PNGs
+    res = run_sweep(cfg, settings, num_seeds=4, out_dir="sw")   # metrics (S, seeds, updates)
+    write_results("sw", res)                                # results.csv / .json, curve PNGs
+    best = rank_settings(summarize(res)[0], "pp_ahead")     # by a named metric
 
 Only HyperParams leaves can be swept (learning rate, entropy / clip / value coefficients, GAE
-lambda, discount and reward weights; see jaxrace.config.SWEEP_KEYS): they are traced scalars,
-so every run of the batch shares one compiled program. Each setting uses the same seeds
+lambda, discount and reward weights; see jaxrace.train.config.SWEEP_KEYS): they are traced
+scalars, so every run of a batch shares one compiled program. Each setting uses the same seeds
 (cfg.seed + 0..num_seeds-1), so settings are compared on common random numbers. LR annealing
 works under a vmapped lr because the schedule is a unit-LR optax transform multiplied by the
 traced lr. Static fields (num_envs, network size, ...) need separate runs.
+
+Runs are trained in batches (`batch_size` runs per program, default all); a batch's run axis is
+split over a 1-D mesh of `devices` local devices (padded to a multiple of them), so a sweep
+spreads over several GPUs (or forced CPU devices). With `out_dir` every (setting, seed) run is
+written, when its batch ends, as a normal run folder ``out_dir/runs/<setting>_seed<k>/``
+(config.json with the setting and seed applied, checkpoint/, metrics.csv: what jaxrace-train
+writes, so jaxrace-evaluate / jaxrace-export / jaxrace-train --resume accept it). A restarted
+sweep skips the runs whose folder holds a finished checkpoint; ``sweep.json`` records the grid
+so a restart with a different one is refused.
 """
 
 from __future__ import annotations
@@ -19,24 +29,38 @@ import csv
 import itertools
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
+from jaxrace.train import checkpoint as ckpt
+from jaxrace.train import runs as run_folders
 from jaxrace.train.config import SWEEP_KEYS, Config, ConfigError, HyperParams
 
 __all__ = [
+    "LOWER_IS_BETTER",
     "SweepResult",
     "grid_settings",
     "hparams_for",
     "parse_grid",
+    "rank_settings",
+    "run_config",
+    "run_dir",
     "run_sweep",
     "summarize",
     "write_results",
 ]
+
+# Training metrics where smaller is better (everything else ranks larger-first).
+LOWER_IS_BETTER = frozenset({"collisions", "crash", "car_collisions", "pp_collisions",
+                             "lap_time", "loss", "v_loss", "pg_loss", "length"})
+SUMMARY_KEYS = ("return", "ahead", "pp_ahead", "collisions", "pp_collisions", "crash",
+                "overtakes", "laps", "lap_time", "reward")
+SWEEP_FILE = "sweep.json"
 
 
 def parse_grid(items) -> dict[str, list[float]]:
@@ -80,39 +104,90 @@ class SweepResult:
     config: Config
     settings: list[dict[str, float]]
     seeds: list[int]
-    metrics: dict[str, np.ndarray]  # (S, num_seeds, num_updates)
+    metrics: dict[str, np.ndarray]  # (S, num_seeds, num_updates); NaN for runs not yet trained
     final_params: object  # params pytree with leading (S, num_seeds) axes (host numpy)
-    final_obs_norm: object = None  # RunningStats with leading (S, num_seeds) axes
+    final_obs_norm: object = None  # obs_norm state dict (mean, var, count), (S, seeds) axes
+    folders: list[list[str]] | None = None  # run folder per (setting, seed), with out_dir
+    trained: list[tuple[int, int]] = field(default_factory=list)  # (setting, seed index) now
+    skipped: list[tuple[int, int]] = field(default_factory=list)  # finished before: read back
+    pending: list[tuple[int, int]] = field(default_factory=list)  # left for a restart
+    devices_used: int = 0  # devices the last batch's runs were placed on
+
+    @property
+    def complete(self) -> bool:
+        return not self.pending
 
 
-def run_sweep(cfg: Config, settings: list[dict[str, float]], num_seeds: int = 1, tracks=None,
-              progress: bool = True) -> SweepResult:
-    """Train len(settings) x num_seeds runs as one vmapped program, in chunks of updates."""
-    from jaxrace.train.ppo import PPO
+def _name(st: dict) -> str:
+    return "_".join(f"{k}={v:g}" for k, v in st.items()) or "base"
 
-    if cfg.num_devices != 1:
-        raise ConfigError("sweeps vmap runs on one device: set num_devices=1")
-    if num_seeds < 1:
-        raise ConfigError(f"num_seeds must be >= 1, got {num_seeds}")
-    ppo = PPO(cfg, tracks)
-    s_n = len(settings)
-    seeds = [cfg.seed + i for i in range(num_seeds)]
-    hps = [hparams_for(cfg, st) for st in settings]
-    hp = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), num_seeds, axis=0), *hps)
-    keys = jnp.tile(jnp.stack([jax.random.PRNGKey(s) for s in seeds]), (s_n, 1))
-    state = jax.jit(jax.vmap(ppo.init))(keys, hp)
+
+def run_config(cfg: Config, setting: dict[str, float], seed: int) -> Config:
+    """The Config of one run: the sweep's with the setting and the seed applied."""
+    return cfg.replace(**setting, seed=seed)
+
+
+def run_dir(out_dir, setting: dict[str, float], seed: int) -> Path:
+    return Path(out_dir) / "runs" / f"{_name(setting)}_seed{seed}"
+
+
+def _finished(folder: Path, num_updates: int) -> bool:
+    try:
+        meta = ckpt.load_meta(folder / "checkpoint")
+    except ckpt.CheckpointError:
+        return False
+    return int(meta.get("update", -1)) >= num_updates and (folder / "metrics.csv").is_file()
+
+
+def _claim_sweep(out: Path, cfg: Config, settings, seeds) -> object:
+    """Lock the sweep folder; a restart must be the same sweep (sweep.json)."""
+    doc = {"config": cfg.to_dict(), "settings": settings, "seeds": seeds}
+    f = out / SWEEP_FILE
+    if f.is_file():
+        old = json.loads(f.read_text())
+        if old != json.loads(json.dumps(doc)):
+            raise run_folders.RunError(
+                f"{out} holds a different sweep ({SWEEP_FILE}: other config, grid or seeds); "
+                f"choose another --out or remove it")
+    lock = run_folders.RunLock(out).acquire()
+    f.write_text(json.dumps(doc, indent=1))
+    return lock
+
+
+def _mesh_sharding(devices: int):
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    devs = jax.local_devices()
+    if devices > len(devs):
+        raise ConfigError(f"devices={devices} but only {len(devs)} local JAX devices exist (on "
+                          f"CPU set XLA_FLAGS=--xla_force_host_platform_device_count=N)")
+    return NamedSharding(Mesh(np.asarray(devs[:devices]), ("runs",)), P("runs"))
+
+
+def _train_batch(ppo, cfg: Config, hps: list, seeds: list[int], devices: int, bar):
+    """Train one batch of runs in one vmapped program: (host state, host metrics (B, U))."""
+    b = len(hps)
+    pad = (-b) % devices  # repeat the last run so the run axis splits evenly
+    hps, seeds = hps + [hps[-1]] * pad, seeds + [seeds[-1]] * pad
+    hp = jax.tree.map(lambda *x: jnp.stack(x), *hps)
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    init, chunk = jax.vmap(ppo.init), lambda k: jax.vmap(lambda s: ppo.train_chunk(s, k))
+    if devices > 1:  # each device runs the vmapped program on its slice of the run axis
+        sh = _mesh_sharding(devices)
+        keys, hp = jax.device_put((keys, hp), sh)
+        split = lambda f: jax.shard_map(f, mesh=sh.mesh, in_specs=sh.spec, out_specs=sh.spec,
+                                        check_vma=False)
+    else:
+        split = lambda f: f
+    state = jax.jit(split(init))(keys, hp)
     chunks: dict[int, object] = {}
     out: list[dict] = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.num_updates, unit="upd", desc=f"sweep {s_n}x{num_seeds}")
     done = 0
     while done < cfg.num_updates:
         k = min(cfg.chunk_updates, cfg.num_updates - done)
         if k not in chunks:
-            chunks[k] = jax.jit(jax.vmap(lambda s, k=k: ppo.train_chunk(s, k)))
+            chunks[k] = jax.jit(split(chunk(k)))
         state, m = chunks[k](state)
         out.append(jax.device_get(m))
         done += k
@@ -120,13 +195,126 @@ def run_sweep(cfg: Config, settings: list[dict[str, float]], num_seeds: int = 1,
             r = out[-1]["return"]
             bar.update(k)
             bar.set_postfix(ret=f"{np.nanmean(r) if np.isfinite(r).any() else float('nan'):.1f}")
-    if bar is not None:
-        bar.close()
-    metrics = {key: np.concatenate([o[key] for o in out], axis=1) for key in out[0]}
-    metrics = {key: v.reshape((s_n, num_seeds) + v.shape[1:]) for key, v in metrics.items()}
-    split = lambda t: jax.tree.map(
-        lambda x: x.reshape((s_n, num_seeds) + x.shape[1:]), jax.device_get(t))
-    return SweepResult(cfg, settings, seeds, metrics, split(state.params), split(state.obs_norm))
+    metrics = {key: np.concatenate([o[key] for o in out], axis=1)[:b] for key in out[0]}
+    placed = len(state.key.sharding.device_set)
+    host = jax.tree.map(lambda x: np.asarray(x)[:b], jax.device_get(state))
+    return host, metrics, placed
+
+
+def _write_run(folder: Path, rcfg: Config, state, metrics: dict, sweep_info: dict) -> None:
+    """A normal run folder (as jaxrace-train writes it) for one trained run."""
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = run_folders.claim(folder, overwrite=True)  # an unfinished leftover is replaced
+    try:
+        run_folders.write_config(folder, rcfg)
+        per = rcfg.agent_steps_per_update
+        n = len(next(iter(metrics.values())))
+        rows = [{"update": u + 1, "agent_steps": (u + 1) * per,
+                 **{k: float(v[u]) for k, v in metrics.items()}} for u in range(n)]
+        run_folders.append_rows(folder / "metrics.csv", rows)
+        ckpt.save_checkpoint(folder / "checkpoint", state, rcfg,
+                             {"planned_updates": rcfg.num_updates, "sweep": sweep_info})
+    finally:
+        lock.release()
+
+
+def _read_run(folder: Path, keys) -> tuple[dict, object, object]:
+    rows = run_folders.read_rows(folder / "metrics.csv")
+    metrics = {k: np.array([float(r[k]) if r.get(k) not in (None, "") else math.nan
+                            for r in rows], np.float32) for k in keys}
+    sd, _ = ckpt.load_raw(folder / "checkpoint")
+    return metrics, sd["params"], sd["obs_norm"]
+
+
+def run_sweep(cfg: Config, settings: list[dict[str, float]], num_seeds: int = 1, tracks=None,
+              progress: bool = True, out_dir=None, batch_size: int | None = None,
+              devices: int = 1, max_batches: int | None = None) -> SweepResult:
+    """Train len(settings) x num_seeds runs, `batch_size` runs per vmapped program.
+
+    devices: local devices the run axis of a batch is split over. out_dir: write run folders
+    and skip the finished ones (see the module docstring). max_batches: stop after this many
+    batches in this call (the rest stay `pending`).
+    """
+    from jaxrace.train.ppo import PPO
+
+    if cfg.num_devices != 1:
+        raise ConfigError("sweep runs are vmapped (each on one device): set num_devices=1 and "
+                          "spread the runs with devices=N")
+    if num_seeds < 1:
+        raise ConfigError(f"num_seeds must be >= 1, got {num_seeds}")
+    if devices < 1:
+        raise ConfigError(f"devices must be >= 1, got {devices}")
+    s_n = len(settings)
+    seeds = [cfg.seed + i for i in range(num_seeds)]
+    all_runs = [(i, j) for i in range(s_n) for j in range(num_seeds)]
+    out = Path(out_dir) if out_dir is not None else None
+    lock = _claim_sweep(out, cfg, settings, seeds) if out is not None else None
+    try:
+        folders = None
+        skipped: list[tuple[int, int]] = []
+        if out is not None:
+            folders = [[str(run_dir(out, st, sd)) for sd in seeds] for st in settings]
+            skipped = [(i, j) for i, j in all_runs
+                       if _finished(Path(folders[i][j]), cfg.num_updates)]
+        todo = [r for r in all_runs if r not in skipped]
+        bs = batch_size or max(len(todo), 1)
+        batches = [todo[a: a + bs] for a in range(0, len(todo), bs)]
+        if max_batches is not None:
+            batches = batches[:max_batches]
+        ppo = PPO(cfg, tracks) if batches else None
+        hps = [hparams_for(cfg, st) for st in settings]
+        per_run: dict[tuple[int, int], tuple] = {}
+        placed = 0
+        bar = None
+        if progress and batches:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.num_updates * len(batches), unit="upd",
+                       desc=f"sweep {s_n}x{num_seeds} ({len(batches)} batches)")
+        try:
+            for bi, batch in enumerate(batches):
+                if bar is not None:
+                    bar.set_description(f"sweep batch {bi + 1}/{len(batches)} "
+                                        f"({len(batch)} runs)")
+                state, m, placed = _train_batch(ppo, cfg, [hps[i] for i, _ in batch],
+                                        [seeds[j] for _, j in batch], devices, bar)
+                for r, (i, j) in enumerate(batch):
+                    st = jax.tree.map(lambda x, r=r: x[r], state)
+                    mr = {k: v[r] for k, v in m.items()}
+                    if out is not None:
+                        _write_run(Path(folders[i][j]), run_config(cfg, settings[i], seeds[j]),
+                                   st, mr, {"setting": settings[i], "seed": seeds[j],
+                                            "index": [i, j]})
+                    per_run[(i, j)] = (mr, st.params, serialization.to_state_dict(st.obs_norm))
+        finally:
+            if bar is not None:
+                bar.close()
+        trained = list(per_run)
+        keys = list(next(iter(per_run.values()))[0]) if per_run else None
+        for i, j in skipped:
+            if keys is None:
+                keys = list(run_folders.read_rows(Path(folders[i][j]) / "metrics.csv")[0])
+                keys = [k for k in keys if k not in ("update", "agent_steps", "wall_s")]
+            per_run[(i, j)] = _read_run(Path(folders[i][j]), keys)
+        pending = [r for r in all_runs if r not in per_run]
+        u_n = cfg.num_updates
+        metrics = {k: np.full((s_n, num_seeds, u_n), np.nan, np.float32) for k in keys or ()}
+        for (i, j), (mr, _, _) in per_run.items():
+            for k in metrics:
+                metrics[k][i, j] = np.asarray(mr[k], np.float32)[:u_n]
+        params = norm = None
+        if per_run and not pending:
+            grid = lambda idx: [[per_run[(i, j)][idx] for j in range(num_seeds)]
+                                for i in range(s_n)]
+            stack = lambda rows: jax.tree.map(
+                lambda *x: np.stack(x), *[jax.tree.map(lambda *y: np.stack(y), *r)
+                                          for r in rows])
+            params, norm = stack(grid(1)), stack(grid(2))
+        return SweepResult(cfg, settings, seeds, metrics, params, norm, folders, trained,
+                           skipped, pending, placed)
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 def _tail_mean(x: np.ndarray) -> float:
@@ -136,36 +324,74 @@ def _tail_mean(x: np.ndarray) -> float:
     return float(x.mean()) if x.size else math.nan
 
 
-def summarize(res: SweepResult, keys=("return", "ahead", "collisions", "laps", "reward")):
-    """(one row per setting with seed mean / std of the final metrics, one row per run)."""
+def summarize(res: SweepResult, keys=SUMMARY_KEYS):
+    """(one row per setting with seed mean / std of the final metrics, one row per run).
+
+    A final metric is the mean of the finite values in the last 10% of updates; keys missing
+    from the sweep's metrics are left out.
+    """
     rows, runs = [], []
+    keys = [k for k in keys if k in res.metrics]
     for i, st in enumerate(res.settings):
         row = {"setting": i, **st}
+        per_run = [{"setting": i, **st, "seed": sd} for sd in res.seeds]
         for key in keys:
-            if key not in res.metrics:
-                continue
             per_seed = [_tail_mean(res.metrics[key][i, j]) for j in range(len(res.seeds))]
-            row[f"final_{key}_mean"] = float(np.nanmean(per_seed)) if np.isfinite(
-                per_seed).any() else math.nan
-            row[f"final_{key}_std"] = float(np.nanstd(per_seed)) if np.isfinite(
-                per_seed).any() else math.nan
+            ok = np.isfinite(per_seed).any()
+            row[f"final_{key}_mean"] = float(np.nanmean(per_seed)) if ok else math.nan
+            row[f"final_{key}_std"] = float(np.nanstd(per_seed)) if ok else math.nan
             for j, v in enumerate(per_seed):
-                if key == "return":
-                    runs.append({"setting": i, **st, "seed": res.seeds[j],
-                                 "final_return": v})
+                per_run[j][f"final_{key}"] = v
+        if res.folders is not None:
+            for j, r in enumerate(per_run):
+                r["folder"] = res.folders[i][j]
         rows.append(row)
+        runs += per_run
     return rows, runs
 
 
-def _name(st: dict) -> str:
-    return "_".join(f"{k}={v:g}" for k, v in st.items()) or "base"
+def rank_settings(rows: list[dict], by: str, tiebreak: str | None = "collisions",
+                  swept_keys=(), orientation: dict | None = None) -> list[dict]:
+    """Setting rows (from `summarize`) best first, by final_<by>_mean, ties by `tiebreak`.
+
+    orientation: metric -> +1 (larger is better) / -1, e.g. the evaluator's RANK_METRICS;
+    otherwise metrics in LOWER_IS_BETTER rank smallest first. NaN ranks last. Ranking by return
+    or reward while a reward weight is swept is refused (ConfigError): different units.
+    """
+    col = f"final_{by}_mean"
+    if rows and col not in rows[0]:
+        have = sorted(k[len("final_"):-len("_mean")] for k in rows[0]
+                      if k.startswith("final_") and k.endswith("_mean"))
+        raise ConfigError(f"cannot rank by {by!r}: the sweep has no such metric; choose from "
+                          f"{have}")
+    if by in ("return", "reward") and any(k.startswith("rew_") for k in swept_keys):
+        raise ConfigError(f"cannot rank by {by!r}: reward weights are swept, so returns are in "
+                          f"different units; rank by e.g. pp_ahead, ahead or collisions")
+
+    def val(r, key):
+        if key is None:
+            return 0.0
+        x = r.get(f"final_{key}_mean", math.nan)
+        if x is None or not math.isfinite(x):
+            return math.inf
+        sign = (orientation or {}).get(key, -1 if key in LOWER_IS_BETTER else 1)
+        return -sign * x
+
+    return sorted(rows, key=lambda r: (val(r, by), val(r, tiebreak)))
 
 
-def write_results(out_dir, res: SweepResult, plot: bool = True) -> dict:
-    """results.csv (per setting), results.json (settings, per-run finals, curves), PNGs."""
+def write_results(out_dir, res: SweepResult, plot: bool = True, extra=None) -> dict:
+    """results.csv (per setting), results.json (settings, per-run finals, curves), PNGs.
+
+    extra: (setting rows, run rows) of more columns (e.g. evaluation metrics) merged in by
+    position, as `summarize` orders them.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, runs = summarize(res)
+    if extra is not None:
+        rows = [{**r, **e} for r, e in zip(rows, extra[0])]
+        runs = [{**r, **e} for r, e in zip(runs, extra[1])]
     cols = list(dict.fromkeys(k for r in rows for k in r))
     with (out / "results.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
