@@ -105,6 +105,26 @@ def test_fused_vs_single_sensors_and_no_wall_lock(results):
         study.summarize(results, cfg=CFG, warmup_s=-1.0)
 
 
+@pytest.fixture(scope="module")
+def route_results(episodes, ring_yaml):
+    route = study.track_route(str(ring_yaml))
+    return [study.process_episode(ep, CFG, seed=i, est_kw={"route": route})
+            for i, ep in enumerate(episodes)]
+
+
+def test_track_aware_prediction_beats_every_sensor(results, route_results):
+    """With the track's raceline (SIM_SETTINGS' "rl" model) the 10 Hz output beats every single
+    sensor in x and y, and beats the coordinated-turn output (no route) on the same runs."""
+    summ = study.summarize(route_results, cfg=CFG)
+    rm = summ["rmse"]
+    for a in (0, 1):
+        for k in ("lidar", "depth", "yolo"):
+            assert rm["ukf"][a] < rm[k][a], (k, a, rm)
+    ct = study.summarize(results, cfg=CFG)["rmse"]["ukf"]
+    assert rm["ukf"][0] + rm["ukf"][1] < ct[0] + ct[1], (rm["ukf"], ct)
+    assert summ["wrong_cluster_share"] == 0.0 and summ["track_loss_rate"] <= 0.01
+
+
 def test_trust_flag_follows_reported_std_and_age(results):
     """ok = a measurement within max_age and both reported std (the filter's times
     std_scale) <= max_pos_std; flagged outputs stay within 2 std about 95 % of the time."""

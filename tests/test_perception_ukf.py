@@ -407,3 +407,123 @@ def test_new_settings_validation():
     with pytest.raises(ValueError, match="smoother needs"):
         logs.rts_smooth(logs.run_events([events.lidar_event(0.1 * i, [[2.0, 0.0]]) for i in range(3)],
                                   _settings(motion_model="ct")))
+
+
+# ----------------------------------------------------------------------------- raceline model
+def _stadium(s, straight=8.0, radius=2.0):
+    """Points (..., 2) at arc length ``s`` of a stadium: a straight from (0, 0) along +x, a
+    left half circle, the straight back and a half circle (counter-clockwise)."""
+    L = 2 * straight + 2 * math.pi * radius
+    s = np.mod(np.asarray(s, float), L)
+    arc = math.pi * radius
+    out = np.zeros(s.shape + (2,))
+    a = s < straight
+    b = (s >= straight) & (s < straight + arc)
+    c = (s >= straight + arc) & (s < 2 * straight + arc)
+    d = s >= 2 * straight + arc
+    out[a] = np.stack([s[a], 0 * s[a]], -1)
+    ph = (s[b] - straight) / radius
+    out[b] = np.stack([straight + radius * np.sin(ph), radius * (1 - np.cos(ph))], -1)
+    out[c] = np.stack([straight - (s[c] - straight - arc), 2 * radius + 0 * s[c]], -1)
+    ph = (s[d] - 2 * straight - arc) / radius
+    out[d] = np.stack([-radius * np.sin(ph), radius * (1 + np.cos(ph))], -1)
+    return out
+
+
+def _stadium_route(xp=np, m=600):
+    L = 2 * 8.0 + 2 * math.pi * 2.0
+    return ukf.make_route(_stadium(np.arange(m) * L / m), L, xp), L
+
+
+def test_make_route_validates():
+    with pytest.raises(ukf.RouteError, match="evenly spaced"):
+        ukf.make_route(np.cumsum(np.r_[0.0, np.ones(9), 5.0])[:, None] * [1.0, 0.0]
+                       + [0.0, 0.0] * np.ones((11, 1)))
+    with pytest.raises(ukf.RouteError, match="8 finite"):
+        ukf.make_route(np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="route_tau"):
+        PoseSettings(route_tau=0.0)
+
+
+def test_rl_transition_follows_the_line():
+    route, L = _stadium_route()
+    _, kap = route.tangent, route.kappa
+    assert np.allclose(kap[(np.arange(600) * L / 600 > 9.0) & (np.arange(600) * L / 600 < 13.0)],
+                       0.5, atol=0.01)  # the half circle of radius 2
+    # on the line, then 0.3 m left of it (inside the turn), at 2 m/s along it: 1.5 s later
+    for d in (0.0, 0.3):
+        x = np.array([7.0, d, 2.0, 0.0, 0.0])
+        out = ukf.rl_transition(x[None], 1.5, route, tau=1.0)[0]
+        s_true = 8.0 + (2.0 * 1.5 - 1.0) * 2.0 / (2.0 - d)  # arc progress on the offset circle
+        ph = (s_true - 8.0) / 2.0
+        p_true = [8.0 + (2.0 - d) * math.sin(ph), 2.0 - (2.0 - d) * math.cos(ph)]
+        assert np.hypot(*(out[:2] - p_true)) < 0.02, (d, out, p_true)
+        assert np.hypot(*out[2:4]) == pytest.approx(2.0, abs=0.02)  # speed kept
+        assert out[ukf.OMEGA] == pytest.approx(2.0 / (2.0 - d), abs=0.03)  # yaw rate of the arc
+    x = np.array([[3.0, 0.2, 1.5, 0.4, 0.1, 0.07]])  # + one trailing (bias) state
+    assert np.allclose(ukf.rl_transition(x, 0.0, route, 1.0), x)  # dt = 0: unchanged
+    assert ukf.rl_transition(x, 0.4, route, 1.0)[0, 5] == 0.07
+
+
+def test_rl_blind_spell_follows_the_raceline():
+    """An opponent on a stadium raceline at 2 m/s, LiDAR centres at 5 Hz along the straight,
+    then no measurement for 1.5 s from just before the half circle: the raceline model's
+    prediction stays on the car; the coordinated turn (omega ~ 0 on the straight) runs off."""
+    rng = np.random.default_rng(3)
+    route, _ = _stadium_route()
+    worst = {}
+    for model in ("ct", "rl"):
+        s = _settings(motion_model=model, q_acc=1e-3, q_omega=0.03, q_pos=1e-6, v0_sigma=2.0,
+                      omega0_sigma=1.0)
+        st = ukf.init_state(s)
+        for i in range(18):  # 0 .. 3.4 s: s = 0 .. 6.8 m, on the straight
+            t = 0.2 * i
+            ev = events.lidar_event(t, [_stadium(2.0 * t) + 0.02 * rng.standard_normal(2)])
+            st, *_ = ukf.tracker_step(st, ev.t, ev.sensor, ev.Z, ev.valid, ev.mask, s,
+                                      route=route)
+        errs = []
+        for t in np.arange(3.5, 4.9001, 0.1):  # 1.5 s blind, into the half circle
+            x, _ = ukf.tracker_predict(st, t, s, route=route)
+            errs.append(np.hypot(*(x[:2] - _stadium(2.0 * t))))
+        worst[model] = max(errs)
+    assert worst["rl"] < 0.3 and worst["ct"] > 3 * worst["rl"], worst
+
+
+def test_rl_jax_step_matches_numpy_and_vmaps():
+    jax = pytest.importorskip("jax")
+    jnp = jax.numpy
+    s = _settings(motion_model="rl", q_acc=1e-3, q_omega=0.03, v0_sigma=2.0)
+    rng = np.random.default_rng(5)
+    route, _ = _stadium_route()
+    evs = []
+    for i in range(30):
+        t = 0.2 * i
+        p = _stadium(1.8 * t + 2.0) + [0.0, 0.1]
+        if i % 3 == 0:
+            evs.append(events.lidar_event(t, [p + 0.02 * rng.standard_normal(2), [3.0, 6.0]]))
+        elif i % 7 != 0:
+            r, b = np.hypot(*p), math.atan2(p[1], p[0])
+            evs.append(events.camera_event(t, r + 0.05 * rng.standard_normal(), b, r, s))
+    ref, pred = [], []
+    st = ukf.init_state(s)
+    for e in evs:
+        Z = np.zeros((2, ukf.NZ)); Z[:len(e.Z)] = e.Z
+        v = np.zeros(2, bool); v[:len(e.valid)] = e.valid
+        st, x, _, _ = ukf.tracker_step(st, e.t, e.sensor, Z, v, e.mask, s, route=route)
+        ref.append(x)
+        pred.append(ukf.tracker_predict(st, e.t + 0.7, s, route=route)[0])
+    with _x64():
+        rj = ukf.make_route(np.asarray(route.xy), float(route.length), jnp)
+        step = jax.jit(jax.vmap(lambda st, t, sen, Z, v, m: ukf.tracker_step(
+            st, t, sen, Z, v, m, s, jnp.zeros(3), jnp, route=rj)))
+        prd = jax.jit(jax.vmap(lambda st, t: ukf.tracker_predict(st, t, s, None, jnp, rj)[0]))
+        B = 3
+        stj = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape),
+                                     ukf.init_state(s, jnp))
+        bc = lambda a: jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a))
+        for e, xr, pr in zip(evs, ref, pred):
+            Z = np.zeros((2, ukf.NZ)); Z[:len(e.Z)] = e.Z
+            v = np.zeros(2, bool); v[:len(e.valid)] = e.valid
+            stj, xj, _, _ = step(stj, bc(e.t), bc(e.sensor), bc(Z), bc(v), bc(e.mask))
+            assert np.abs(np.asarray(xj) - xr[None]).max() < 1e-9
+            assert np.abs(np.asarray(prd(stj, bc(e.t + 0.7))) - pr[None]).max() < 1e-9

@@ -20,7 +20,8 @@ jaxrace.perception.settings.SIM_SETTINGS, scored at 10 Hz in the ego frame). ``-
 name or map yaml (default: tracks/default, else the shared Spielberg map). The last line (with
 --json) is {"rmse": {"lidar", "depth", "yolo", "ukf"}: [x, y], "track_loss_rate",
 "wrong_cluster_share", "episodes", ...}; see jaxrace.perception.study.summarize for the
-definitions. ``--calibrate --episodes N`` refits the simulated sensor models instead;
+definitions; ``--no-route`` withholds the raceline from the estimator (coordinated-turn
+prediction instead of the track-aware one). ``--calibrate --episodes N`` refits the simulated sensor models instead;
 ``--calibrate-trust --episodes N`` fits the estimator's std scale (its trust flag) on N runs of
 each track of the comma-separated ``--track`` list (the largest of the per-track scales).
 """
@@ -65,6 +66,9 @@ def main(argv=None) -> int:
                     help="--episodes: processes for the (numpy) filter pass")
     ap.add_argument("--calibrate", action="store_true",
                     help="re-run the calibration on this log and print the chosen settings")
+    ap.add_argument("--no-route", action="store_true",
+                    help="--episodes: no raceline for the estimator (coordinated-turn "
+                    "prediction instead of the track-aware one)")
     ap.add_argument("--calibrate-trust", action="store_true",
                     help="--episodes: fit the estimator's std scale behind its trust flag")
     a = ap.parse_args(argv)
@@ -72,8 +76,8 @@ def main(argv=None) -> int:
         ap.error("give exactly one of --log FILE.csv or --episodes N")
     if a.episodes is not None:
         return _episodes(ap, a)
-    if a.track is not None or a.seed is not None or a.calibrate_trust:
-        ap.error("--track, --seed and --calibrate-trust go with --episodes")
+    if a.track is not None or a.seed is not None or a.calibrate_trust or a.no_route:
+        ap.error("--track, --seed, --no-route and --calibrate-trust go with --episodes")
     try:
         log = logs.read_log(_resolve(a.log))
     except ValueError as e:
@@ -150,12 +154,13 @@ def _episodes(ap, a) -> int:
     track = a.track or study.default_track()
     try:
         summ, kept = study.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
-                                 workers=a.workers)
+                                     workers=a.workers, use_route=not a.no_route)
     except (ValueError, OSError) as e:
         ap.error(str(e))
     dt = time.time() - t0
     r, n = summ["rmse"], summ["n"]
-    print(f"{summ['episodes']} simulated episodes on {track} (seed {seed}, {dt:.0f} s; "
+    print(f"{summ['episodes']} simulated episodes on {track} (seed {seed}, {dt:.0f} s, "
+          f"{'coordinated-turn' if a.no_route else 'track-aware'} prediction; "
           f"{summ['crashed']} ended early by a crash)")
     print("RMSE x / y [m], ego frame (single sensors on their own measurements, "
           f"UKF at 10 Hz from {summ['warmup_s']:g} s after acquisition):")
@@ -194,7 +199,7 @@ def _episodes(ap, a) -> int:
                           for k, v in summ["paired"].items()},
                "warmup_s": summ["warmup_s"],
                "max_loss_s": summ["max_loss_s"], "crashed": summ["crashed"], "n": n,
-               "seed": seed, "seconds": round(dt, 1)}
+               "seed": seed, "seconds": round(dt, 1), "route": not a.no_route}
         print(json.dumps(_finite(out)))
     return 0
 
@@ -207,7 +212,8 @@ def _calibrate_trust(ap, a, study, t0) -> int:
     try:
         for track in tracks:
             res = study.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
-                                  workers=a.workers, keep=None, est_kw={"std_scale": 1.0})[1]
+                                  workers=a.workers, keep=None, est_kw={"std_scale": 1.0},
+                                  use_route=not a.no_route)[1]
             per_track[track] = study.calibrate_trust(res, warmup_s=a.warmup)
     except (ValueError, OSError) as e:
         ap.error(str(e))

@@ -20,11 +20,15 @@ On top of :func:`jaxrace.perception.ukf.tracker_step`, :class:`OpponentEstimator
 * the chosen box's yaw updates the direction of the velocity (``heading_sigma``).
 * a trust flag from the filter's own covariance (scaled by the calibrated
   :data:`TRUST_STD_SCALE`) and the time since the last accepted measurement.
+* a track-aware prediction (``route``: the raceline or centreline, world frame; with
+  ``settings.motion_model="rl"``, the default of SIM_SETTINGS): through blind spells the track is
+  predicted along that line (:func:`~jaxrace.perception.ukf.rl_transition`), which needs the
+  odometry pose in the line's (map) frame; without a route the model is the coordinated turn.
 
 Closed loop::
 
     from jaxrace.perception.estimator import OpponentEstimator
-    est = OpponentEstimator(seed=0)              # SIM_SETTINGS, SIM_SENSORS
+    est = OpponentEstimator(seed=0, route=(raceline_xy, raceline_length))  # SIM_SETTINGS
     est.reset()                                   # at every episode start
     # every control step, with the ego's full scan (EnvConfig(scan_mode="full")):
     pose_w, vel_b, ok = est.update(t, scan, ego_pose, ego_vel_body, opp_pose=true_opp_pose)
@@ -132,20 +136,33 @@ class OpponentEstimator:
     ``std_scale``); :meth:`ok` flags an output trustworthy when a measurement was accepted
     within ``max_age`` s and both reported std are at most ``max_pos_std`` (0.25 m: then 2 std,
     the 95 % bound, stays within the 0.5 m that counts as a lost track).
+
+    ``route``: the reference line for ``settings.motion_model="rl"`` (a
+    :class:`~jaxrace.perception.ukf.Route`, an evenly spaced (M, 2) world line, or a tuple
+    ``(xy, length)`` as the policy stores its raceline); ignored by the other models and by
+    ``ego_motion`` other than "world".
     """
 
     def __init__(self, settings: PoseSettings = SIM_SETTINGS, sensors: SimSensors = SIM_SENSORS,
                  seed: int = 0, max_age: float = 2.0, max_pos_std: float = 0.25,
                  heading_sigma: float = 0.05, heading_min_speed: float = 0.5,
-                 reject_inflation: float = 4.0, std_scale: float = TRUST_STD_SCALE):
+                 reject_inflation: float = 4.0, std_scale: float = TRUST_STD_SCALE,
+                 route=None):
         if max_age <= 0 or max_pos_std <= 0 or heading_sigma <= 0 or std_scale <= 0:
             raise ValueError("max_age, max_pos_std, heading_sigma and std_scale must be > 0")
-        if settings.motion_model == "ct" and sensors.ego_motion == "corotating":
-            raise ValueError("motion_model 'ct' needs SimSensors.ego_motion 'world' or 'none' "
+        if settings.motion_model != "cv" and sensors.ego_motion == "corotating":
+            raise ValueError(f"motion_model {settings.motion_model!r} needs SimSensors.ego_motion 'world' or 'none' "
                              "(its turn rate is the opponent's own; 'corotating' turns the "
                              "velocity with the ego)")
         if reject_inflation < 1:
             raise ValueError(f"reject_inflation must be >= 1, got {reject_inflation}")
+        if isinstance(route, tuple) and not isinstance(route, ukf.Route):
+            route = ukf.make_route(*route)
+        elif route is not None and not isinstance(route, ukf.Route):
+            route = ukf.make_route(route)
+        # the line is used by the "rl" model with world-velocity states only
+        self.route = (route if settings.motion_model == "rl" and sensors.ego_motion == "world"
+                      else None)
         self.reject_inflation = reject_inflation
         self.heading_sigma = heading_sigma
         self.heading_min_speed = heading_min_speed
@@ -173,6 +190,14 @@ class OpponentEstimator:
     def initialized(self) -> bool:
         return bool(self.state.initialized)
 
+    def _route(self, odom, pose=None):
+        """The route in the current ego frame, placed with the ego's map-frame ``pose``
+        (localisation; default the odometry pose ``odom``); None without a route or pose."""
+        pose = odom if pose is None else pose
+        if self.route is None or pose is None:
+            return None
+        return ukf.route_in_frame(self.route, np.asarray(pose, float))
+
     def _moved(self, odom):
         """``(state, ego)`` to hand to the tracker for the ego frame of odometry pose ``odom``
         (see ``SimSensors.ego_motion``)."""
@@ -188,10 +213,11 @@ class OpponentEstimator:
         T[:2, :2] = rotation(d[2]).T
         return self.state._replace(x=x, P=T @ np.asarray(self.state.P) @ T.T), None
 
-    def _step(self, ev: events.Event, odom, ego_vel):
+    def _step(self, ev: events.Event, odom, ego_vel, pose=None):
         state, ego = self._moved(odom)
         self.state, _, _, info = ukf.tracker_step(state, ev.t, ev.sensor, ev.Z, ev.valid,
-                                                  ev.mask, self.s, ego)
+                                                  ev.mask, self.s, ego,
+                                                  route=self._route(odom, pose))
         if odom is not None:
             self.odom = np.asarray(odom, float)
         if (bool(self.state.initialized) and not bool(info.accepted) and not bool(info.reinit)
@@ -209,10 +235,11 @@ class OpponentEstimator:
             self.state = self.state._replace(x=x)
         return info
 
-    def lidar_step(self, t: float, centres, odom=None, ego_vel=None, yaws=None):
+    def lidar_step(self, t: float, centres, odom=None, ego_vel=None, yaws=None, pose=None):
         """Process one LiDAR detector output: candidate centres (K, 2) [m, LiDAR frame] at
         time ``t`` [s]; ``odom`` the odometry pose, ``ego_vel`` the ego body velocity (vx, vy)
-        [m/s] (initialises the track's velocity), ``yaws`` (K,) the boxes' yaw (mod pi) [rad].
+        [m/s] (initialises the track's velocity), ``yaws`` (K,) the boxes' yaw (mod pi) [rad],
+        ``pose`` the ego's map-frame pose that places the route (default ``odom``).
 
         Wall-lock guard: when two or more candidates fall inside the gate of an established
         track, the scan is ambiguous (the car beside a wall piece) and is not used
@@ -221,18 +248,19 @@ class OpponentEstimator:
         of the velocity (:meth:`heading_update`). Returns the tracker's StepInfo.
         """
         centres = np.asarray(centres, float).reshape(-1, 2)
-        if self.initialized and len(centres) > 1 and self._ambiguous(t, centres, odom):
+        if self.initialized and len(centres) > 1 and self._ambiguous(t, centres, odom,
+                                                                        pose):
             self.n_ambiguous += 1
             centres, yaws = centres[:0], None
-        info = self._step(events.lidar_event(t, centres), odom, ego_vel)
+        info = self._step(events.lidar_event(t, centres), odom, ego_vel, pose)
         if yaws is not None and bool(info.accepted) and self.sensors.ego_motion != "none":
             yaw = float(np.asarray(yaws, float)[int(info.index)]) + self.s.lidar_mount[2]
             self.heading_update(yaw)
         return info
 
-    def _ambiguous(self, t, centres, odom) -> bool:
+    def _ambiguous(self, t, centres, odom, pose=None) -> bool:
         state, ego = self._moved(odom)
-        x, P = ukf.tracker_predict(state, t, self.s, ego)
+        x, P = ukf.tracker_predict(state, t, self.s, ego, route=self._route(odom, pose))
         m = self.s.lidar_mount
         R = rotation(m[2]).T  # base -> LiDAR frame
         S = R @ P[:2, :2] @ R.T + self.s.lidar_sigma ** 2 * np.eye(2)
@@ -262,18 +290,18 @@ class OpponentEstimator:
         return True
 
     def camera_step(self, t: float, det: camera.CameraDetection | None, odom=None,
-                    ego_vel=None):
+                    ego_vel=None, pose=None):
         """Process one camera frame (a detection or None) at ``t`` [s]; StepInfo."""
-        return self._step(events.camera_detection_event(det, t, self.s), odom, ego_vel)
+        return self._step(events.camera_detection_event(det, t, self.s), odom, ego_vel, pose)
 
-    def predict(self, t: float, odom=None):
+    def predict(self, t: float, odom=None, pose=None):
         """Estimate ``(x, P)`` at ``t`` [s] in the ego frame of odometry pose ``odom``
         (state layout of :mod:`ukf`); NaN before the first initialisation."""
         if not self.initialized:
             n = ukf.state_dim(self.s)
             return np.full(n, np.nan), np.full((n, n), np.nan)
         state, ego = self._moved(odom)
-        return ukf.tracker_predict(state, t, self.s, ego)
+        return ukf.tracker_predict(state, t, self.s, ego, route=self._route(odom, pose))
 
     def std(self, P) -> np.ndarray:
         """Reported position std (x, y) [m] of an estimate with covariance ``P``: the filter's
@@ -365,19 +393,20 @@ class OpponentEstimator:
             rate = wrap_angle(yaw - self._last[1]) / (t - self._last[0])
             self._yaw_rate += 0.3 * (float(np.clip(rate, -3.2, 3.2)) - self._yaw_rate)
         self._yaw, self._last = yaw, (float(t), yaw)
-        w = (float(x[ukf.OMEGA]) if self.s.motion_model == "ct" and sn.ego_motion == "world"
-             else self._yaw_rate)  # the "ct" state carries the opponent's own yaw rate
+        w = (float(x[ukf.OMEGA]) if ukf.kin_dim(self.s) > ukf.NX and sn.ego_motion == "world"
+             else self._yaw_rate)  # the "ct"/"rl" state carries the opponent's own yaw rate
         vb = rotation(yaw).T @ v_w  # world -> opponent body
         return np.array([p_w[0], p_w[1], yaw]), np.array([vb[0], vb[1], w]), self.ok(t, P)
 
 
 def estimated_opponent_states(times, scans, ego_poses, ego_vels=None, opp_poses=None,
                               settings: PoseSettings = SIM_SETTINGS,
-                              sensors: SimSensors = SIM_SENSORS, seed: int = 0):
+                              sensors: SimSensors = SIM_SENSORS, seed: int = 0, route=None):
     """Estimator output for a whole recorded episode (one :meth:`OpponentEstimator.update`
     per control step): ``times`` (T,) [s], ``scans`` (T, 1080) [m], ``ego_poses`` (T, 3) world,
     ``ego_vels`` (T, 3) body or None, ``opp_poses`` (T, 3) true world poses for the simulated
-    camera or None (LiDAR only). Returns ``(opp_pose_world (T, 3), opp_vel_body (T, 3),
+    camera or None (LiDAR only); ``route`` the raceline (see :class:`OpponentEstimator`).
+    Returns ``(opp_pose_world (T, 3), opp_vel_body (T, 3),
     ok (T,))``, all finite."""
     times = np.asarray(times, float)
     n = len(times)
@@ -389,7 +418,7 @@ def estimated_opponent_states(times, scans, ego_poses, ego_vels=None, opp_poses=
     for name, a in (("ego_vels", ego_vels), ("opp_poses", opp_poses)):
         if a is not None and np.shape(a) != (n, 3):
             raise ValueError(f"{name} must be (T, 3) = ({n}, 3), got {np.shape(a)}")
-    est = OpponentEstimator(settings, sensors, seed)
+    est = OpponentEstimator(settings, sensors, seed, route=route)
     P, V, ok = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, bool)
     for k in range(n):
         P[k], V[k], ok[k] = est.update(times[k], scans[k], ego_poses[k],

@@ -72,6 +72,9 @@ class PoseSettings:
     q_pos: float = 1e-4      # position random walk (uncompensated ego motion) [m^2/s]
     v_damping: float = 0.0   # velocity decay rate [1/s]; 0 = constant velocity (the paper's)
     motion_model: str = "cv"  # "cv" constant velocity (the paper's) | "ct" coordinated turn
+    #                           | "rl" raceline following (needs a route, else "ct")
+    route_tau: float = 1.0   # "rl": lateral-velocity time constant across the line [s]
+    route_offset_tau: float = math.inf  # "rl": the lateral offset returns to the line [s]
     q_omega: float = 0.5     # "ct": turn-rate random walk [rad^2/s^3]
     omega0_sigma: float = 0.5  # "ct": initial turn-rate std [rad/s]
     omega_max: float = 3.2   # "ct": turn-rate bound [rad/s] (the env's yaw-rate scale)
@@ -106,8 +109,8 @@ class PoseSettings:
     lost_timeout: float = 6.0              # no accepted update for this long => lost [s]
 
     def __post_init__(self):
-        if self.motion_model not in ("cv", "ct"):
-            raise ValueError(f"PoseSettings.motion_model must be 'cv' or 'ct', "
+        if self.motion_model not in ("cv", "ct", "rl"):
+            raise ValueError(f"PoseSettings.motion_model must be 'cv', 'ct' or 'rl', "
                              f"got {self.motion_model!r}")
         for name in ("q_acc", "q_pos", "q_bias", "q_omega", "v_damping", "lidar_sigma",
                      "yolo_sigma0",
@@ -116,7 +119,8 @@ class PoseSettings:
             if not (isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)):
                 raise ValueError(f"PoseSettings.{name} must be a finite number >= 0, got {v!r}")
         for name in ("p0_sigma", "v0_sigma", "bias0_sigma", "omega0_sigma", "omega_max",
-                     "reinit_pos_std", "alpha"):
+                     "reinit_pos_std", "alpha", "route_tau",
+                     "route_offset_tau"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PoseSettings.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("lidar_mount", "camera_mount"):
@@ -150,13 +154,14 @@ REAL_CAR = PoseSettings()
 # Simulation estimator settings (NOT the real car's calibration). Sensor models (lidar_*,
 # camera_mount, bearing_sigma, depth_*, yolo_*) fitted by logs.sensor_fit on simulated
 # calibration episodes: study.calibrate_sim_settings(20, seed=1000) on the shared Spielberg map
-# (`scripts/estimate_pose.py --calibrate --episodes 20`). Coordinated turn in the
-# odometry-compensated frame (ego_motion "world"): the opponent's own speed and turn rate are
-# nearly constant between detections; q_acc / q_omega chosen on a grid (docs/decisions.md).
+# (`scripts/estimate_pose.py --calibrate --episodes 20`). Raceline following ("rl": the
+# coordinated turn's state, predicted along the track's raceline when the estimator has one,
+# else the coordinated turn) in the odometry-compensated frame (ego_motion "world"); q_acc /
+# q_omega chosen on a grid for "ct" (docs/decisions.md).
 # No bias states (the simulation has no drifting biases); v0_sigma: the opponent's speed differs
 # from the ego's by up to ~1 m/s; only the camera, which identifies the car, starts a track.
 SIM_SETTINGS = REAL_CAR.replace(
-    motion_model="ct", q_acc=0.001, q_omega=0.03,
+    motion_model="rl", q_acc=0.001, q_omega=0.03,
     q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
     lost_timeout=4.0,
     lidar_mount=(0.071444, 0.0042220, -0.0013569), lidar_sigma=0.040547,
@@ -192,6 +197,10 @@ class SimSensors:
       the opponent's own velocity in the current ego frame), ``"corotating"`` (the track moves
       with the ego but keeps its ego-frame velocity; constant-velocity model only) or
       ``"none"`` (ego motion left to the process noise, the paper's).
+    * Localisation: the ego's map-frame pose (a particle filter on the real car), which places
+      the raceline for the track-aware prediction: the true pose plus white noise
+      ``localization_noise`` (std per position axis [m], yaw [rad]) at every control step;
+      odometry drifts, the localisation does not.
     """
 
     lidar_rate: float = 1.5           # detector output rate [Hz]
@@ -202,6 +211,7 @@ class SimSensors:
     camera: CameraParams = SIM_CAMERA
     range_model: tuple = SIM_RANGE_MODEL
     odom_noise: tuple = (0.02, 0.02)  # odometry noise std (speed [m/s], yaw rate [rad/s])
+    localization_noise: tuple = (0.03, 0.01)  # map-frame pose noise std ([m] per axis, [rad])
     ego_motion: str = "world"         # odometry use: one of EGO_MOTION
     occlusion: bool = True            # the camera does not see through walls
     detector: DetectorParams = DetectorParams(max_missing=2)
@@ -214,7 +224,8 @@ class SimSensors:
         if self.ego_motion not in EGO_MOTION:
             raise ValueError(f"SimSensors.ego_motion must be one of {EGO_MOTION}, "
                              f"got {self.ego_motion!r}")
-        if self.lidar_noise < 0 or min(self.odom_noise) < 0 or self.lidar_centre_sigma < 0:
+        if (self.lidar_noise < 0 or min(self.odom_noise) < 0 or self.lidar_centre_sigma < 0
+                or len(self.localization_noise) != 2 or min(self.localization_noise) < 0):
             raise ValueError("SimSensors noise levels must be >= 0")
         if len(self.range_model) != 3:
             raise ValueError("SimSensors.range_model must be (a, b, c)")

@@ -16,6 +16,9 @@ levels of the paper's car (:class:`~jaxrace.perception.settings.SimSensors`), in
   simulated samples; a car hidden behind a wall (checked on the LiDAR scan) is not seen.
 * **Odometry** every control step (20 Hz): the ego's pose increments with white noise, used to
   move the track into the current ego frame (ego-motion compensation).
+* **Localisation** every control step: the ego's map-frame pose with white noise
+  (``SimSensors.localization_noise``), which places the raceline for the track-aware
+  prediction (odometry drifts over an episode; a map-frame localisation does not).
 
 The opponent follows the raceline by pure pursuit at a speed drawn per episode from
 ``opp_speed``; the ego follows it on the same line with a gap controller whose target gap
@@ -23,6 +26,10 @@ oscillates within ``gap_band``, so the range changes and the opponent moves acro
 view. Episodes that end in a crash are cut before it. The filter (numpy,
 :data:`~jaxrace.perception.settings.SIM_SETTINGS`) is fed the events causally and predicted to
 a 10 Hz output grid, which is scored against the truth.
+
+The estimator gets the track's raceline (:func:`track_route`, the line the opponent follows) for
+its track-aware prediction through blind spells (``SIM_SETTINGS.motion_model="rl"``);
+``use_route=False`` runs the coordinated-turn model instead.
 
 Study: ``python scripts/estimate_pose.py --episodes 100 --json`` (:func:`run_study`); the
 estimator's trust flag is calibrated on such runs by :func:`calibrate_trust`.
@@ -58,6 +65,7 @@ __all__ = [
     "sensor_ticks",
     "simulate_episodes",
     "summarize",
+    "track_route",
 ]
 
 
@@ -232,6 +240,14 @@ def _trackset(track: str):
     return load_trackset(track)[0]
 
 
+def track_route(track: str | None = None) -> ukf.Route:
+    """The raceline of ``track`` (default :func:`default_track`) as the estimator's
+    :class:`~jaxrace.perception.ukf.Route` (world frame; the env's float32 points, as an
+    exported policy stores them)."""
+    ts = _trackset(track or default_track())
+    return ukf.make_route(np.asarray(ts.line_xy[0], float), float(ts.length[0]))
+
+
 def simulate_episodes(n: int, track: str | None = None, cfg: SimConfig = SimConfig(),
                       seed: int = 0, first: int = 0) -> list:
     """Run episodes ``first .. first+n-1`` of seed ``seed`` in JAX (vmapped); list of
@@ -336,6 +352,11 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
     if T > 1:
         odom_vel[1:] = relative_pose(odom[:-1], odom[1:])[:, :2] / np.diff(ep.t)[:, None]
         odom_vel[0] = odom_vel[1]
+    # the map-frame pose (localisation) placing the raceline; its own stream, so that the
+    # sensor noise draws do not depend on whether the estimator has a route
+    loc_rng = np.random.default_rng([seed, 1])
+    ln = sn.localization_noise
+    loc = ep.ego + loc_rng.standard_normal(ep.ego.shape) * np.array([ln[0], ln[0], ln[1]])
     lidar_tick = sensor_ticks(ep.t, sn.lidar_rate, rng.uniform(0, 1 / sn.lidar_rate))
     camera_tick = sensor_ticks(ep.t, sn.camera_rate, rng.uniform(0, 1 / sn.camera_rate))
     output_tick = sensor_ticks(ep.t, cfg.output_rate, 1.0 / cfg.output_rate)  # 0.1, 0.2, ... s
@@ -352,7 +373,7 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
         truth = gt[k, :2]
         if lidar_tick[k]:
             cen, yaws = est.sense_lidar(ep.scan[k])
-            info = est.lidar_step(t, cen, odom[k], odom_vel[k], yaws)
+            info = est.lidar_step(t, cen, odom[k], odom_vel[k], yaws, pose=loc[k])
             cnt["lidar_events"] += 1
             base = ukf.from_sensor_frame(cen, lidar_true_mount) if len(cen) else cen
             if _nearest(base, gt[k])[1] <= 0.5:
@@ -367,7 +388,7 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
                 rec["lidar_gt"].append(truth)
         if camera_tick[k]:
             det = est.simulate_camera(gt[k], ep.scan[k])
-            info = est.camera_step(t, det, odom[k], odom_vel[k])
+            info = est.camera_step(t, det, odom[k], odom_vel[k], pose=loc[k])
             cnt["camera_events"] += 1
             cnt["camera_used"] += int(bool(info.accepted) or bool(info.reinit))
             if det is not None and det.false_positive:
@@ -387,12 +408,12 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
                     rec["depth_raw"].append(det.depth * u)
                     rec["depth_gt"].append(truth)
         if (lidar_tick[k] or camera_tick[k]) and est.initialized:
-            x, _ = est.predict(t, odom[k])  # the estimate right after this step's update(s)
+            x, _ = est.predict(t, odom[k], loc[k])  # the estimate right after this step's update(s)
             rec["event_t"].append(t)
             rec["event_x"].append(x[:2])
             rec["event_gt"].append(truth)
         if output_tick[k]:
-            x, P = est.predict(t, odom[k])
+            x, P = est.predict(t, odom[k], loc[k])
             rec["out_ok"].append(bool(est.ok(t, P)))
             rec["out_std"].append(est.std(P))
             rec["out_t"].append(t)
@@ -531,15 +552,18 @@ def _process_job(job):
 def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = SimConfig(),
               settings: PoseSettings = SIM_SETTINGS, seed: int = 0, chunk: int = 25,
               keep: int = 1, warmup_s: float = 1.0, workers: int = 1,
-              est_kw: dict | None = None) -> tuple:
+              est_kw: dict | None = None, use_route: bool = True) -> tuple:
     """Simulate ``episodes`` runs (JAX, in chunks of ``chunk``), run each through the
     detectors and the filter (numpy; in ``workers`` processes; ``est_kw``: extra
-    :class:`OpponentEstimator` options), and score them (:func:`summarize`). Returns
+    :class:`OpponentEstimator` options; ``use_route``: give it the track's raceline,
+    :func:`track_route`), and score them (:func:`summarize`). Returns
     ``(summary, results)``: the first ``keep`` :class:`EpisodeResult` (all with ``keep=None``).
     Results do not depend on ``workers``."""
     if episodes < 1 or chunk < 1 or workers < 1:
         raise ValueError(f"need episodes, chunk and workers >= 1, got {episodes}, {chunk}, "
                          f"{workers}")
+    if use_route:
+        est_kw = {"route": track_route(track), **(est_kw or {})}
     results = []
     pool = None
     if workers > 1:

@@ -13,7 +13,12 @@ Conventions
   ``motion_model="ct"`` (coordinated turn) appends the turn rate ``omega`` [rad/s]: the
   velocity vector rotates at ``omega`` and the position follows the arc, which is how a car on
   a curving track moves (use it with ego odometry, below, so that ``omega`` is the opponent's
-  own yaw rate). With ``settings.bias_states`` (the calibrated real-car default) two random-walk
+  own yaw rate). ``motion_model="rl"`` (raceline following) keeps the "ct" state but predicts
+  along a reference line (the raceline or the centreline, a :class:`Route` expressed in the
+  current ego frame, :func:`route_in_frame`): the position moves along the line at the
+  along-track speed, the lateral offset drifts with a decaying lateral velocity, the velocity
+  turns with the line and ``omega`` becomes speed x the line's curvature
+  (:func:`rl_transition`); without a route it falls back to "ct". With ``settings.bias_states`` (the calibrated real-car default) two random-walk
   states ``[b_yolo, b_depth]`` [m] follow the kinematic ones: slowly drifting camera range biases
   that the accurate LiDAR keeps calibrated online. Angles in radians, wrapped to [-pi, pi).
 * Sigma points: scaled unscented transform (Wan & van der Merwe 2000; alpha, beta, kappa), order
@@ -71,6 +76,8 @@ __all__ = [
     "NX",
     "NZ",
     "OMEGA",
+    "Route",
+    "RouteError",
     "StepInfo",
     "TrackState",
     "UpdateInfo",
@@ -88,11 +95,17 @@ __all__ = [
     "init_from_measurement",
     "init_state",
     "kin_dim",
+    "make_route",
     "mahalanobis2",
     "measurement_noise",
     "merwe_weights",
     "predict_measurement",
     "process_noise",
+    "rl_transition",
+    "route_at",
+    "route_heading",
+    "route_in_frame",
+    "route_project",
     "sigma_points",
     "state_dim",
     "to_sensor_frame",
@@ -297,9 +310,159 @@ def ct_transition(sig, dt, xp=np):
     return xp.concatenate([kin, sig[..., OMEGA + 1:]], axis=-1)
 
 
-def transition(sig, dt, s, xp=np):
-    """Motion model of settings ``s`` (``s.motion_model``) applied to (..., n) states."""
-    if s.motion_model == "ct":
+# --------------------------------------------------------------------------- reference line
+class Route(NamedTuple):
+    """A closed reference line for the "rl" motion model, evenly spaced in arc length: points
+    ``xy`` (M, 2) [m], unit tangents ``tangent`` (M, 2), curvature ``kappa`` (M,) [1/m] (left
+    turns > 0), the lap ``length`` [m], the tangent's heading change from point 0 ``psi`` (M,)
+    [rad, unwrapped] and over a whole lap ``turn`` [rad] (a pytree under JAX). World frame as
+    made by :func:`make_route`; :func:`route_in_frame` expresses it in an ego frame."""
+
+    xy: Any
+    tangent: Any
+    kappa: Any
+    length: Any
+    psi: Any
+    turn: Any
+
+
+class RouteError(ValueError):
+    """A reference line that cannot serve as a :class:`Route`."""
+
+
+def make_route(xy, length=None, xp=np) -> Route:
+    """:class:`Route` from a closed line ``xy`` (M, 2) [m] evenly spaced in arc length (the
+    env's / policy's ``raceline_xy``; a repeated closing point is dropped); ``length`` its lap
+    length [m] (default: the closed polyline's). Raises :class:`RouteError` on fewer than 8
+    points, non-finite values or uneven spacing (resample with ``curves.resample_closed``)."""
+    xy = np.asarray(xy, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise RouteError(f"route points must be (M, 2), got shape {xy.shape}")
+    if len(xy) > 1 and np.hypot(*(xy[-1] - xy[0])) < 1e-9:
+        xy = xy[:-1]
+    if len(xy) < 8 or not np.all(np.isfinite(xy)):
+        raise RouteError(f"route needs >= 8 finite points, got {len(xy)}")
+    seg = np.hypot(*(np.roll(xy, -1, axis=0) - xy).T)
+    if seg.min() < 0.5 * seg.mean() or seg.max() > 1.5 * seg.mean():
+        raise RouteError("route points must be evenly spaced in arc length (segment lengths "
+                         f"{seg.min():.4g}..{seg.max():.4g} m); resample the line first")
+    L = float(seg.sum()) if length is None else float(length)
+    if not (math.isfinite(L) and L > 0):
+        raise RouteError(f"route length must be finite and > 0, got {length!r}")
+    d = np.roll(xy, -1, axis=0) - np.roll(xy, 1, axis=0)
+    tan = d / np.hypot(*d.T)[:, None]
+    head = np.arctan2(tan[:, 1], tan[:, 0])
+    kappa = np.asarray(wrap_angle(np.roll(head, -1) - np.roll(head, 1))) / (2.0 * L / len(xy))
+    dpsi = np.asarray(wrap_angle(np.roll(head, -1) - head))
+    psi = np.concatenate([[0.0], np.cumsum(dpsi[:-1])])
+    return Route(xp.asarray(xy), xp.asarray(tan), xp.asarray(kappa), xp.asarray(L),
+                 xp.asarray(psi), xp.asarray(float(np.sum(dpsi))))
+
+
+def route_in_frame(route: Route, pose, xp=np) -> Route:
+    """``route`` expressed in the frame of ``pose`` (3,) = [x, y, yaw] (world; the ego pose)."""
+    pose = xp.asarray(pose, dtype=float)
+    Rm = rotation(pose[2], xp)
+    return route._replace(xy=to_local(route.xy, pose, xp), tangent=route.tangent @ Rm)
+
+
+def _perp(t, xp):
+    return xp.stack([-t[..., 1], t[..., 0]], axis=-1)
+
+
+def route_at(route: Route, s, xp=np):
+    """Point (..., 2), unit tangent (..., 2) and curvature (...) of ``route`` at arc length
+    ``s`` (...) [m] (any real; wrapped to the lap), linearly interpolated between points."""
+    M = route.xy.shape[0]
+    ds = route.length / M
+    q = xp.mod(s, route.length) / ds
+    fl = xp.floor(q)
+    f = (q - fl)[..., None]
+    i0 = fl.astype(int) % M
+    i1 = (i0 + 1) % M
+    c = (1.0 - f) * route.xy[i0] + f * route.xy[i1]
+    t = (1.0 - f) * route.tangent[i0] + f * route.tangent[i1]
+    t = t / xp.sqrt(xp.sum(t * t, axis=-1, keepdims=True))
+    k = (1.0 - f[..., 0]) * route.kappa[i0] + f[..., 0] * route.kappa[i1]
+    return c, t, k
+
+
+def route_heading(route: Route, s, xp=np):
+    """Heading change of ``route``'s tangent from arc length 0 to ``s`` (...) [m] (any real:
+    whole laps add ``route.turn``) [rad], linearly interpolated."""
+    M = route.xy.shape[0]
+    q = s / (route.length / M)
+    fl = xp.floor(q)
+    f = q - fl
+    i = fl.astype(int)
+    i0 = i % M
+    lap = (i - i0) // M
+    nxt = xp.where(i0 + 1 < M, route.psi[(i0 + 1) % M], route.turn)
+    return route.psi[i0] + f * (nxt - route.psi[i0]) + lap * route.turn
+
+
+def route_project(route: Route, p, xp=np):
+    """Arc length ``s`` (...) [m] of the point of ``route`` nearest to ``p`` (..., 2) (the
+    nearest point's two segments, same frame as the route)."""
+    M = route.xy.shape[0]
+    ds = route.length / M
+    diff = p[..., None, :] - route.xy
+    i = xp.argmin(xp.sum(diff * diff, axis=-1), axis=-1)
+
+    def on_segment(j):
+        a, b = route.xy[j % M], route.xy[(j + 1) % M]
+        ab = b - a
+        u = xp.clip(xp.sum((p - a) * ab, axis=-1) / xp.sum(ab * ab, axis=-1), 0.0, 1.0)
+        r = p - (a + u[..., None] * ab)
+        return (j + u) * ds, xp.sum(r * r, axis=-1)
+
+    s1, e1 = on_segment(i)
+    s0, e0 = on_segment(i - 1)
+    return xp.mod(xp.where(e1 <= e0, s1, s0), route.length)
+
+
+def rl_transition(sig, dt, route: Route, tau: float, xp=np, offset_tau: float = math.inf):
+    """Raceline-following motion of (..., 5+) states ``[px, py, vx, vy, omega, ...]`` over
+    ``dt`` [s] along ``route`` (same frame as the states). Each state is put in track
+    coordinates at its nearest route point: arc length ``s``, offsets along / across the line
+    ``(e, d)`` and velocity ``(u, w)`` along / across it. Then ``s += u dt``; the lateral
+    velocity decays with time constant ``tau`` [s] (a car settles on its line) and moves ``d``
+    accordingly, and ``d`` itself returns to the line with time constant ``offset_tau`` [s]
+    (inf: kept; the car covers ``u dt`` along its own offset line, :func:`route_heading`); position and velocity are rebuilt in the line's frame at the new ``s`` (they
+    turn with the line) and ``omega = u kappa(s)`` (kept when ``dt == 0``). Exact for a car
+    at constant speed on the line or on a parallel one; later components (biases) unchanged."""
+    p, v = sig[..., :2], sig[..., 2:4]
+    s = route_project(route, p, xp)
+    c0, t0, _ = route_at(route, s, xp)
+    n0 = _perp(t0, xp)
+    r = p - c0
+    e, d = xp.sum(r * t0, axis=-1), xp.sum(r * n0, axis=-1)
+    u, w = xp.sum(v * t0, axis=-1), xp.sum(v * n0, axis=-1)
+    a = xp.exp(-dt / tau)
+    b = xp.exp(-dt / offset_tau)
+    g = tau * (1.0 - a)  # integral of the decaying lateral velocity over dt
+    d1, w1 = b * d + g * w, a * w
+    # the car covers u dt along its own line, at offset d: from s to s1 that is
+    # (s1 - s) - d (psi(s1) - psi(s)) (psi the line's heading); solved by fixed-point steps
+    dm = 0.5 * (d + d1)
+    psi0 = route_heading(route, s, xp)
+    s1 = s + u * dt
+    for _ in range(3):
+        s1 = s + u * dt + dm * (route_heading(route, s1, xp) - psi0)
+    c1, t1, k1 = route_at(route, s1, xp)
+    n1 = _perp(t1, xp)
+    p1 = c1 + e[..., None] * t1 + d1[..., None] * n1
+    v1 = u[..., None] * t1 + w1[..., None] * n1
+    om = xp.where(dt > 0, u * k1 / xp.maximum(1.0 - k1 * d1, 0.5), sig[..., OMEGA])
+    return xp.concatenate([p1, v1, om[..., None], sig[..., OMEGA + 1:]], axis=-1)
+
+
+def transition(sig, dt, s, xp=np, route: Route | None = None):
+    """Motion model of settings ``s`` (``s.motion_model``) applied to (..., n) states; "rl"
+    needs ``route`` (in the states' frame) and is "ct" without one."""
+    if s.motion_model == "rl" and route is not None:
+        return rl_transition(sig, dt, route, s.route_tau, xp, s.route_offset_tau)
+    if s.motion_model in ("ct", "rl"):
         return ct_transition(sig, dt, xp)
     return cv_transition(sig, dt, s.v_damping, xp)
 
@@ -309,7 +472,7 @@ def process_noise(dt, s, xp=np):
     position/velocity, then random walks for the turn rate (``q_omega`` [rad^2/s^3], "ct") and
     the camera range biases (``q_bias`` [m^2/s])."""
     Q = cv_process_noise(dt, s.q_acc, s.q_pos, xp)
-    extra = ([s.q_omega] if s.motion_model == "ct" else []) + [s.q_bias] * (2 if s.bias_states
+    extra = ([s.q_omega] if kin_dim(s) > NX else []) + [s.q_bias] * (2 if s.bias_states
                                                                         else 0)
     if not extra:
         return Q
@@ -322,8 +485,9 @@ def process_noise(dt, s, xp=np):
 
 
 def kin_dim(s) -> int:
-    """Kinematic state length for settings ``s``: 4 (``"cv"``) or 5 (``"ct"``, with omega)."""
-    return NX + (1 if s.motion_model == "ct" else 0)
+    """Kinematic state length for settings ``s``: 4 (``"cv"``) or 5 (``"ct"`` and ``"rl"``,
+    with omega)."""
+    return NX + (1 if s.motion_model in ("ct", "rl") else 0)
 
 
 def state_dim(s) -> int:
@@ -464,19 +628,20 @@ def init_state(s, xp=np) -> TrackState:
                       n_cam_reject=xp.zeros((), dtype=int))
 
 
-def _prior(state: TrackState, t, s, ego, xp):
+def _prior(state: TrackState, t, s, ego, xp, route=None):
     dt = xp.maximum(t - state.t, 0.0)
     x, P = state.x, state.P
     if ego is not None:
         x, P = ego_motion_compensate(x, P, xp.asarray(ego, dtype=float), xp)
-    return ukf_predict(x, P, lambda c: transition(c, dt, s, xp), process_noise(dt, s, xp),
-                       s.alpha, s.beta, s.kappa, xp)
+    return ukf_predict(x, P, lambda c: transition(c, dt, s, xp, route),
+                       process_noise(dt, s, xp), s.alpha, s.beta, s.kappa, xp)
 
 
-def tracker_predict(state: TrackState, t, s, ego=None, xp=np):
+def tracker_predict(state: TrackState, t, s, ego=None, xp=np, route: Route | None = None):
     """Prediction ``(x, P)`` of the track at output time ``t`` [s] (state unchanged); use it for
-    a fixed-rate output (e.g. 10 Hz) between sensor events."""
-    return _prior(state, xp.asarray(t, dtype=float), s, ego, xp)
+    a fixed-rate output (e.g. 10 Hz) between sensor events. ``route``: as in
+    :func:`tracker_step`."""
+    return _prior(state, xp.asarray(t, dtype=float), s, ego, xp, route)
 
 
 def _hx(sig, sensor, s, xp):
@@ -520,7 +685,8 @@ def _gate_threshold(dof, table, xp):
     return tab[xp.clip(dof, 0, len(table))]
 
 
-def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=np):
+def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=np,
+                 route: Route | None = None):
     """Process one sensor event: predict to ``t`` [s], gate, update or re-initialise.
 
     ``sensor``: ``LIDAR`` or ``CAMERA``. ``Z`` (K, NZ) candidate measurements (LiDAR: K box
@@ -529,6 +695,8 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     which components are measured (LiDAR ``(1, 1, 0)``; camera ``(1, 1, depth_ok)``).
     ``s``: PoseSettings. ``ego``: optional ego displacement ``(dx, dy, dyaw)`` since the
     previous event (see the module docstring); ``None`` = absorbed by process noise.
+    ``route``: the reference line of ``motion_model="rl"`` in the ego frame at ``t``
+    (:func:`route_in_frame` of the world :class:`Route` at the ego's pose); ``None``: "ct".
 
     Gating: the candidate with the smallest squared Mahalanobis distance ``d2`` is chosen.
     Camera components are first gated one by one (``d2_i <= s.component_gate``, 1 dof) and
@@ -557,7 +725,7 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     t = xp.asarray(t, dtype=float)
     is_lidar = sensor == LIDAR
     am = _angle_mask(sensor, xp)
-    xpr, Ppr = _prior(state, t, s, ego, xp)
+    xpr, Ppr = _prior(state, t, s, ego, xp, route)
     R = measurement_noise(xpr, sensor, s, xp)
     hx = lambda sig: _hx(sig, sensor, s, xp)
     zp, S, _ = predict_measurement(xpr, Ppr, hx, R, s.alpha, s.beta, s.kappa, am, xp)
