@@ -167,15 +167,16 @@ class ControllerConfig:
         return cls(**kw)
 
 
-def make_estimator(config: ControllerConfig):
+def make_estimator(config: ControllerConfig, route=None):
     """The numpy opponent estimator for the car: the chosen settings, the LiDAR detector at
-    ``config.lidar_rate`` with no simulated detection noise."""
+    ``config.lidar_rate`` with no simulated detection noise; ``route`` the raceline ``(xy,
+    length)`` for the track-aware prediction (used by the simulation settings)."""
     from jaxrace.perception.estimator import OpponentEstimator
     from jaxrace.perception.settings import REAL_CAR, SIM_SENSORS, SIM_SETTINGS
 
     settings = REAL_CAR if config.estimator_settings == "real" else SIM_SETTINGS
     sensors = SIM_SENSORS.replace(lidar_rate=float(config.lidar_rate), lidar_centre_sigma=0.0)
-    return OpponentEstimator(settings, sensors, seed=config.seed)
+    return OpponentEstimator(settings, sensors, seed=config.seed, route=route)
 
 
 def _finite_record(rec, fields, what: str) -> None:
@@ -205,7 +206,7 @@ class CarController:
                                                      max_bad_fraction=config.max_bad_fraction)
         self.driver = Driver(policy, builder)
         if config.opponent == "estimator" and estimator is None:
-            estimator = make_estimator(config)
+            estimator = make_estimator(config, (builder.line_xy, float(builder.length)))
         self.estimator = estimator if config.opponent == "estimator" else None
         self.log = log if log is not None else logging.getLogger("jaxrace.car").warning
         self._reason: tuple[str, str] | None = None  # (kind, message) while stopped
