@@ -4,6 +4,17 @@
         [--track NAME|PATH ...] [--solo-episodes 32] [--max-time S] [--stochastic]
         [--opponent-state true|estimated] [--estimated-episodes 20] [--baselines]
         [--start-gap 2 8] [--seed 0] [--out DIR] [--no-pictures] [--debug]
+        [--pool N [--heldout]] [--train-pool N] [--pool-families F ...] [--shipped]
+        [--shared-tracks [DIR]]
+
+Tracks: --track (repeatable), or by default the checkpoint's training tracks; --pool N adds N
+generated tracks (`jaxrace.tracks.pool.make_pool`, cached) from HELDOUT_SEEDS with --heldout,
+else from the run's own training seeds; --train-pool N adds the first N of the run's training
+pool; --shipped adds every shipped track; --shared-tracks adds the real maps of the shared
+tracks folder (each sub-folder's map yaml with a centerline / raceline; skipped with a note
+when the folder is absent). Every row says whether the policy trained on its track (its
+Config's tracks and pool) and its width / length band; report.md and the JSON add the rows
+pooled per band, trained-on and held-out side by side (`jaxrace.eval.evaluate.band_summary`).
 
 Per track and opponent (`jaxrace.eval.evaluate.evaluate_track`): race episodes from a standing
 start with the opponent 2-8 m ahead, the policy alone (flying and first laps) and the raceline
@@ -43,6 +54,8 @@ HEADLINE = ("overtake_success", "collision_rate", "episodes", "solo_lap_time_s",
             "solo_start_lap_time_s", "wall_collision_rate", "car_collision_rate", "laps",
             "max_time_s", "nonfinite_actions_ego", "nonfinite_actions_opponent",
             "nonfinite_actions_flag")
+BAND_KEYS = ("label", "opponent", "band", "trained", "tracks", "episodes", "overtake_success",
+             "collision_rate", "wall_collision_rate", "car_collision_rate", "solo_lap_ratio")
 TABLE_COLS = (("driver", "label", "{}"), ("success", "overtake_success", "{:.2f}"),
               ("coll", "collision_rate", "{:.2f}"), ("wall", "wall_collision_rate", "{:.2f}"),
               ("car", "car_collision_rate", "{:.2f}"),
@@ -86,6 +99,18 @@ def parse_args(argv=None):
     ap.add_argument("--out", default=None, help="output dir (default: eval_<run name>)")
     ap.add_argument("--no-pictures", action="store_true")
     ap.add_argument("--replay-frames", type=int, default=120)
+    ap.add_argument("--pool", type=int, default=0, metavar="N",
+                    help="add N generated pool tracks (held-out seeds with --heldout)")
+    ap.add_argument("--heldout", action="store_true",
+                    help="--pool tracks from HELDOUT_SEEDS (never trained on)")
+    ap.add_argument("--train-pool", type=int, default=0, metavar="N",
+                    help="add the first N tracks of the run's own training pool")
+    ap.add_argument("--pool-families", nargs="+", default=None,
+                    help="families of --pool tracks (default all; --train-pool: the run's)")
+    ap.add_argument("--pool-workers", type=int, default=2, help="processes making pool tracks")
+    ap.add_argument("--shipped", action="store_true", help="add every shipped track")
+    ap.add_argument("--shared-tracks", nargs="?", const="", default=None, metavar="DIR",
+                    help="add the real maps in DIR (default ../shared/tracks)")
     add_debug_flag(ap)
     args = ap.parse_args(argv)
     if args.episodes < 1:
@@ -96,6 +121,10 @@ def parse_args(argv=None):
         ap.error("--estimated-episodes must be >= 1")
     if args.max_time is not None and not args.max_time > 0:
         ap.error("--max-time must be > 0")
+    if args.pool < 0 or args.train_pool < 0:
+        ap.error("--pool / --train-pool must be >= 0")
+    if args.heldout and not args.pool:
+        ap.error("--heldout needs --pool N")
     try:
         args.opp_specs = list(args.opponent or ["pure_pursuit:1.5"])
         args.opponents = [E.parse_opponent(s) for s in args.opp_specs]
@@ -123,6 +152,66 @@ def md_table(rows, extra=()) -> str:
     return "\n".join(out)
 
 
+def band_table(bands) -> str:
+    """Markdown table of `band_summary` groups: band, trained / held-out, tracks, rates."""
+    cols = [("band", "band", "{}"), ("trained", "trained", "{}"), ("tracks", "tracks", "{}")]
+    cols += [c for c in TABLE_COLS if c[1] in (
+        "label", "overtake_success", "collision_rate", "wall_collision_rate",
+        "car_collision_rate", "solo_lap_ratio", "episodes")]
+    rows = [dict(b, trained="yes" if b["trained"] else "held-out") for b in bands]
+    out = ["| " + " | ".join(c[0] for c in cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        out.append("| " + " | ".join("-" if r.get(k) is None else f.format(r.get(k))
+                                     for _, k, f in cols) + " |")
+    return "\n".join(out)
+
+
+def track_specs(args, policy) -> list[tuple[str, str]]:
+    """(name or map yaml, source) of every track to evaluate on, in order, without repeats."""
+    from jaxrace.tracks.families import FAMILIES
+    from jaxrace.tracks.pool import HELDOUT_SEEDS, TRAIN_SEEDS, make_pool
+    from jaxrace.tracks.registry import available_tracks
+
+    cfg = policy.config if policy is not None else None
+    extra = args.pool or args.train_pool or args.shipped or args.shared_tracks is not None
+    specs = [(t, "given") for t in args.track or ()]
+    if not args.track and not extra:
+        specs += [(t, "training") for t in (cfg.track if cfg is not None else ("default",))]
+    if args.shipped:
+        specs += [(t, "shipped") for t in available_tracks()]
+    fams = tuple(args.pool_families or ()) or FAMILIES
+    if args.pool:
+        if args.heldout:
+            seeds, src = HELDOUT_SEEDS[: args.pool], "pool-heldout"
+        else:
+            start = cfg.track_pool_seed if cfg is not None else 0
+            seeds, src = TRAIN_SEEDS[start: start + args.pool], "pool-train"
+        specs += [(str(p), src) for p in make_pool(seeds, fams, workers=args.pool_workers)]
+    if args.train_pool:
+        if cfg is None or not cfg.track_pool:
+            print("note: --train-pool: this run trained on no generated pool; skipped",
+                  file=sys.stderr)
+        else:
+            n = min(args.train_pool, cfg.track_pool)
+            rfams = tuple(cfg.track_pool_families) or FAMILIES
+            specs += [(str(p), "pool-train")
+                      for p in make_pool(cfg.pool_seeds()[:n], rfams, workers=args.pool_workers)]
+    if args.shared_tracks is not None:
+        yamls, folder = E.shared_track_yamls(args.shared_tracks or None)
+        if not yamls:
+            print(f"note: --shared-tracks: no maps with a centerline / raceline under {folder} "
+                  "(folder absent or empty); skipped", file=sys.stderr)
+        specs += [(str(y), "shared") for y in yamls]
+    seen, out = set(), []
+    for t, src in specs:
+        if t not in seen:
+            seen.add(t)
+            out.append((t, src))
+    if not out:
+        raise ValueError("no tracks to evaluate on")
+    return out
+
+
 def pick_episode(rec) -> int:
     """Index of an episode worth replaying: a strict success, else a pass, else a crash, else 0."""
     for m in (M.successes(rec), rec["ever_passed"], rec["ego_crashed"]):
@@ -143,7 +232,8 @@ def main(argv=None) -> int:
     t_all = time.perf_counter()
     ck = None if args.checkpoint.lower() == "none" else resolve_checkpoint(args.checkpoint)
     policy = load_policy(ck) if ck is not None else None
-    tracks = args.track or (list(policy.config.track) if policy is not None else ["default"])
+    specs = track_specs(args, policy)
+    tracks = [t for t, _ in specs]
     drivers = [E.Driver("policy")] if policy is not None else []
     if args.baselines or policy is None:
         drivers += [ScriptedDriver("pure_pursuit", args.pp_speed),
@@ -152,12 +242,17 @@ def main(argv=None) -> int:
     out = Path(args.out or f"eval_{name}")
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
     solo_keys = keys[:min(args.solo_episodes, args.episodes)] if args.solo_episodes else None
+    from jaxrace.tracks.registry import resolve_track
+
+    trained = E.trained_track_paths(policy.config if policy is not None else None)
     loaded = [(t, *load_trackset([t])) for t in tracks]  # every track checked before any work
+    info = {t: E.track_row_info(data[0], resolve_track(t), trained, src)
+            for (t, src), (_, _, data) in zip(specs, loaded)}
     out.mkdir(parents=True, exist_ok=True)
     rows, est_rows, pictures, cache = [], [], [], {}
     pp = policy.pparams if policy is not None else None
     cfg = policy.config if policy is not None else None
-    for _, ts, data in loaded:
+    for spec_t, ts, data in loaded:
         td = data[0]
         for spec, opp in zip(args.opp_specs, args.opponents):
             recs = {}
@@ -169,7 +264,8 @@ def main(argv=None) -> int:
                                             stochastic=args.stochastic, reference_cache=cache,
                                             return_record=True)
                 recs[drv.label] = rec
-                rows.append(dict(track=td.name, opponent=spec, label=drv.label, **row,
+                rows.append(dict(track=td.name, opponent=spec, label=drv.label,
+                                 **info[spec_t], **row,
                                  eval_s=round(time.perf_counter() - t0, 2)))
                 print(f"[{td.name} vs {spec}] {drv.label}: {args.episodes} episodes in "
                       f"{time.perf_counter() - t0:.1f} s (compile included)", file=sys.stderr)
@@ -240,7 +336,9 @@ def main(argv=None) -> int:
            "action_std": policy.action_std if policy else None,
            "start_gap_m": list(args.start_gap), "seed": args.seed, "tracks": tracks,
            "opponents": args.opp_specs, "nonfinite_actions_flag": flag, "rows": rows,
-           "closed_loop": est_rows, "pictures": pictures, "total_s": round(total, 1)}
+           "closed_loop": est_rows, "pictures": pictures, "total_s": round(total, 1),
+           "width_bands": E.band_summary(rows, E.WIDTH_BANDS, "width_m"),
+           "length_bands": E.band_summary(rows, E.LENGTH_BANDS, "length_m")}
     (out / "report.json").write_text(json.dumps(doc, indent=1, default=str))
     write_markdown(out / "report.md", doc)
     last = {k: head.get(k) for k in HEADLINE}
@@ -249,13 +347,19 @@ def main(argv=None) -> int:
                 action_std=policy.action_std if policy else None,
                 nonfinite_actions_flag=flag, report=str(out / "report.md"),
                 total_s=round(total, 1),
-                per_track=[{k: r.get(k) for k in ("track", "opponent", "label") + HEADLINE}
-                           for r in rows])
+                per_track=[{k: r.get(k) for k in ("track", "opponent", "label", "trained",
+                                                  "width_band", "length_band") + HEADLINE}
+                           for r in rows],
+                width_bands=[{k: b.get(k) for k in BAND_KEYS} for b in doc["width_bands"]],
+                length_bands=[{k: b.get(k) for k in BAND_KEYS} for b in doc["length_bands"]])
     if est_rows:
         last["closed_loop"] = [{k: r.get(k) for k in ("track", "opponent", "opponent_state",
                                                       "overtake_success", "collision_rate",
                                                       "episodes", "nonfinite_actions_flag")}
                                for r in est_rows]
+    if len({r["track"] for r in rows}) > 1:
+        print("\n== by width band ==\n" + band_table(doc["width_bands"]))
+        print("\n== by length band ==\n" + band_table(doc["length_bands"]))
     if flag:
         print("WARNING: a driver produced non-finite actions (see nonfinite_actions_*)",
               file=sys.stderr)
@@ -296,6 +400,16 @@ def write_markdown(path: Path, doc: dict) -> None:
                               ""]
                 if "bars" in p:
                     lines += [f"![rates]({p['bars']})", ""]
+    if len({r["track"] for r in doc["rows"]}) > 1:
+        lines += ["## Summary by width band (mean track width)", "",
+                  band_table(doc["width_bands"]), "",
+                  "## Summary by length band (lap length)", "", band_table(doc["length_bands"]),
+                  "", "## Tracks", "", md_table(
+                      [r for r in doc["rows"]], extra=[
+                          ("track", "track", "{}"), ("opponent", "opponent", "{}"),
+                          ("source", "source", "{}"), ("trained", "trained", "{}"),
+                          ("width m", "width_m", "{:.2f}"), ("length m", "length_m", "{:.0f}")]),
+                  ""]
     for p in doc["pictures"]:
         if "training_curves" in p:
             lines += ["## Training curves", "", f"![training curves]({p['training_curves']})", ""]

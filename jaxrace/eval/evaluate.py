@@ -24,13 +24,21 @@ or from the `OpponentEstimator`'s, so the two arms differ only in the estimate.
 
 Horizon: the policy's training episode length (Config.max_time) unless max_time is given.
 Units: m, s, rad; rates are fractions of episodes in [0, 1].
+
+Track bands. Per-track rows carry the track's mean width (`track_features`: the total width
+w_right + w_left of its centerline, averaged along the lap), its lap length and whether the
+policy trained on it; `band_summary` pools rows per band and trained / held-out:
+width bands < 1.2 m, 1.2-2 m, > 2 m (WIDTH_BANDS), length bands < 30 m, 30-100 m, > 100 m
+(LENGTH_BANDS); a value on a boundary belongs to the band above it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -46,6 +54,15 @@ from jaxrace.train.policy import CheckpointPolicy, env_config, env_param_kwargs
 
 __all__ = [
     "DRIVER_KINDS",
+    "LENGTH_BANDS",
+    "ROW_LABELS",
+    "WIDTH_BANDS",
+    "band_of",
+    "band_summary",
+    "shared_track_yamls",
+    "track_features",
+    "track_row_info",
+    "trained_track_paths",
     "Driver",
     "control_dt",
     "eval_env",
@@ -62,6 +79,12 @@ __all__ = [
 ]
 
 DRIVER_KINDS = ("policy", "raceline")
+# per-track row fields that describe the row, not a metric (pool_rows drops them)
+ROW_LABELS = ("track", "opponent", "label", "trained", "source", "track_path", "width_m",
+              "width_min_m", "width_max_m", "length_m", "width_band", "length_band", "eval_s")
+# (label, lo, hi) m: lo <= value < hi
+WIDTH_BANDS = (("< 1.2 m", 0.0, 1.2), ("1.2-2 m", 1.2, 2.0), ("> 2 m", 2.0, math.inf))
+LENGTH_BANDS = (("< 30 m", 0.0, 30.0), ("30-100 m", 30.0, 100.0), ("> 100 m", 100.0, math.inf))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -422,9 +445,9 @@ def evaluate_track(tracks, track_data, ego: Driver, opp: Driver | None,
 def pool_rows(rows: Sequence[dict]) -> dict:
     """Pooled metrics of per-track rows: episode-weighted means (over the rows that have the
     value), summed counts; solo_lap_ratio is the mean of the per-track ratios (each against its
-    own reference). The row labels (track, opponent, label) are dropped."""
-    rows = [{k: v for k, v in r.items() if k not in ("track", "opponent", "label")}
-            for r in rows]
+    own reference). The row labels (ROW_LABELS: track, opponent, label, what the track is) are
+    dropped."""
+    rows = [{k: v for k, v in r.items() if k not in ROW_LABELS} for r in rows]
     out: dict[str, Any] = {}
     w = [float(r["episodes"]) for r in rows]
     for k in rows[0]:
@@ -440,6 +463,101 @@ def pool_rows(rows: Sequence[dict]) -> dict:
     ratios = [r["solo_lap_ratio"] for r in rows if r.get("solo_lap_ratio") is not None]
     out["solo_lap_ratio"] = float(np.mean(ratios)) if ratios else None
     return out
+
+
+# ------------------------------------------------------------------------------ track bands
+
+
+def track_features(track_data) -> dict:
+    """The width and length a track is banded by: width_m (mean total width of the centerline,
+    w_right + w_left; where the centerline has no widths, twice the distance field at its
+    points), width_min_m, width_max_m and length_m (lap length of the raceline), all m."""
+    c = np.asarray(track_data.centerline, np.float64)
+    w = c[:, 2] + c[:, 3]
+    if not np.all(w > 0):
+        m = track_data.map
+        cr = np.floor(m.world_to_cell(c[:, :2])).astype(int)
+        h, wd = track_data.sdf.shape
+        w = 2.0 * track_data.sdf[np.clip(cr[:, 1], 0, h - 1), np.clip(cr[:, 0], 0, wd - 1)]
+    return {"width_m": float(np.mean(w)), "width_min_m": float(np.min(w)),
+            "width_max_m": float(np.max(w)), "length_m": float(track_data.length)}
+
+
+def band_of(value: float, bands=WIDTH_BANDS) -> str:
+    """The label of the band holding `value` (lo <= value < hi); ValueError outside them all."""
+    for label, lo, hi in bands:
+        if lo <= value < hi:
+            return label
+    raise ValueError(f"{value!r} lies in none of the bands {[b[0] for b in bands]}")
+
+
+def band_summary(rows: Sequence[dict], bands=WIDTH_BANDS, key: str = "width_m") -> list[dict]:
+    """Rows pooled (`pool_rows`) per (driver label, opponent, band of row[key], trained):
+    one dict per group that has rows, in band order, trained-on before held-out, with band,
+    trained, tracks (their number) and track_names. Rows need key and "trained"."""
+    out = []
+    groups = list(dict.fromkeys((r.get("label"), r.get("opponent")) for r in rows))
+    for label, opp in groups:
+        for name, lo, hi in bands:
+            for trained in (True, False):
+                here = [r for r in rows if r.get("label") == label and r.get("opponent") == opp
+                        and bool(r["trained"]) == trained and lo <= float(r[key]) < hi]
+                if not here:
+                    continue
+                pooled = pool_rows(here)
+                out.append(dict(label=label, opponent=opp, band=name, trained=trained,
+                                tracks=len({r.get("track") for r in here}),
+                                track_names=sorted({str(r.get("track")) for r in here}),
+                                **pooled))
+    return out
+
+
+def track_row_info(track_data, path, trained_paths=(), source: str = "given") -> dict:
+    """What a per-track row says about its track: track_path, source, trained (its resolved
+    yaml is one of `trained_paths`), `track_features` and the width / length bands."""
+    f = track_features(track_data)
+    here = str(Path(path).resolve())
+    trained = here in {str(Path(t).resolve()) for t in trained_paths}
+    return dict(track_path=here, source=source, trained=trained, **f,
+                width_band=band_of(f["width_m"], WIDTH_BANDS),
+                length_band=band_of(f["length_m"], LENGTH_BANDS))
+
+
+def trained_track_paths(config: Config | None) -> list[str]:
+    """Map yamls a policy of `config` trained on (Config.track and its generated pool)."""
+    if config is None:
+        return []
+    from jaxrace.train.ppo import training_track_paths
+
+    return training_track_paths(config)
+
+
+def shared_track_yamls(root: str | os.PathLike | None = None) -> tuple[list[Path], Path]:
+    """(map yamls, the folder searched) of the real maps in the shared tracks folder: each
+    sub-folder's <name>_map.yaml that has a centerline or raceline CSV beside it (the other maps
+    have no reference line). root: default $JAXRACE_SHARED/tracks, else ../shared/tracks of the
+    working directory, else of the repository. An absent folder gives no yamls."""
+    if root is not None:
+        cands = [Path(root)]
+    else:
+        cands = []
+        if os.environ.get("JAXRACE_SHARED"):
+            cands.append(Path(os.environ["JAXRACE_SHARED"]) / "tracks")
+        cands += [Path.cwd().parent / "shared" / "tracks",
+                  Path(__file__).resolve().parents[2].parent / "shared" / "tracks"]
+    folder = next((c for c in cands if c.is_dir()), cands[0])
+    if not folder.is_dir():
+        return [], folder
+    out = []
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+        y = sub / f"{sub.name}_map.yaml"
+        if y.is_file() and any((sub / f"{sub.name}_{k}.csv").is_file()
+                               for k in ("centerline", "raceline")):
+            out.append(y)
+    return out, folder
+
+
+# ------------------------------------------------------------------------------ many tracks
 
 
 def evaluate(policy: CheckpointPolicy | None, tracks: Sequence[str] | None = None, *,
@@ -465,19 +583,24 @@ def evaluate(policy: CheckpointPolicy | None, tracks: Sequence[str] | None = Non
     opp = parse_opponent(opponent)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     solo_keys = keys[:min(solo_episodes, episodes)] if solo_episodes else None
+    from jaxrace.tracks.registry import resolve_track
+
+    trained = trained_track_paths(policy.config if policy is not None else None)
     rows, cache = [], {}
     for name in tracks:
         ts, data = load_trackset([name])
         row = evaluate_track(ts, data[0], ego, opp, policy, keys, solo_keys=solo_keys,
                              max_time=max_time, start_gap=start_gap, stochastic=stochastic,
                              reference_cache=cache)
-        rows.append(dict(track=data[0].name, opponent=opponent, label=ego.label, **row))
+        rows.append(dict(track=data[0].name, opponent=opponent, label=ego.label,
+                         **track_row_info(data[0], resolve_track(name), trained), **row))
     out = pool_rows(rows)
     out.update(opponent=opponent, label=ego.label, stochastic=bool(stochastic),
                horizon="set" if max_time is not None else (
                    "policy training (Config.max_time)" if policy is not None else "default"),
                action_std=policy.action_std if policy is not None else None,
-               per_track=rows)
+               per_track=rows, width_bands=band_summary(rows, WIDTH_BANDS, "width_m"),
+               length_bands=band_summary(rows, LENGTH_BANDS, "length_m"))
     return out
 
 

@@ -50,6 +50,7 @@ __all__ = [
     "distance_at",
     "load_track",
     "load_trackset",
+    "packed_cells",
     "resolve_track",
     "stack_tracks",
 ]
@@ -246,9 +247,18 @@ def load_track(
     return TrackData(name, m, sdf, line, length, centerline, raceline)
 
 
-def stack_tracks(tracks: Sequence[TrackData]) -> TrackSet:
+def packed_cells(track: TrackData) -> int:
+    """Cells `track` takes in a TrackSet's packed `sdf` buffer (its grid with the border)."""
+    return (track.sdf.shape[0] + 2) * (track.sdf.shape[1] + 2)
+
+
+def stack_tracks(tracks: Sequence[TrackData], capacity: int | None = None) -> TrackSet:
     """Stack host tracks into one device TrackSet, their distance fields packed back to back
-    (each with its one-cell zero border; no padding to the largest map)."""
+    (each with its one-cell zero border; no padding to the largest map).
+
+    capacity: total cells of the packed buffer, zero-padded at its end (None: just what the
+    tracks need), so TrackSets of different tracks share one shape (no recompilation when a
+    trainer swaps them); MapError when the tracks need more."""
     if not tracks:
         raise ValueError("stack_tracks needs at least one track")
     ns = {t.line.shape[0] for t in tracks}
@@ -261,6 +271,11 @@ def stack_tracks(tracks: Sequence[TrackData]) -> TrackSet:
     if total > MAX_PACKED_CELLS:
         raise MapError(f"{len(tracks)} tracks hold {total} distance-field cells, more than the "
                        f"{MAX_PACKED_CELLS} an int32 index reaches; stack fewer or coarser maps")
+    if capacity is not None:
+        if total > int(capacity):
+            raise MapError(f"{len(tracks)} tracks need {total} distance-field cells, more than "
+                           f"the capacity {int(capacity)}")
+        total = int(capacity)
     sdf = np.zeros(total, np.float32)
     for t, off, (hp, wp) in zip(tracks, offsets, shapes):
         grid = sdf[off : off + hp * wp].reshape(hp, wp)

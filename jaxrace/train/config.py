@@ -68,6 +68,26 @@ class Config:
     rew_smooth: float = _DEFAULT_REWARDS.smooth
     reward_scale: float = 0.1  # rewards are multiplied by this before GAE (keeps values ~O(10))
 
+    # ---------------------------------------------------------------- track pool
+    # Generated training tracks (jaxrace.tracks.pool, TRAIN_SEEDS only) trained on together with
+    # `track`; with tracks_per_batch > 0 only that many are in the env batch at a time, a subset
+    # redrawn every track_refresh_every updates (same shapes: no recompilation).
+    track_pool: int = 0  # generated tracks (seeds track_pool_seed ..), 0: only `track`
+    track_pool_families: tuple[str, ...] = ()  # families in turn (empty: all of them)
+    track_pool_seed: int = 0  # first training seed of the pool
+    tracks_per_batch: int = 0  # tracks active at a time (0: all of `track` + the pool)
+    track_refresh_every: int = 0  # updates between subset redraws (0: never)
+
+    # ---------------------------------------------------------------- domain randomisation
+    # drawn per env and episode (jaxrace.env.Randomization); sensor noise is simulated only
+    # when one of the noise ranges is non-zero (EnvConfig.sensor_noise)
+    dr_mu: tuple[float, float] = (1.0, 1.0)  # friction multiplier range
+    dr_mass: tuple[float, float] = (1.0, 1.0)  # mass / inertia multiplier range
+    dr_delay: int = 0  # extra steering delay, 0..this many physics steps (0.01 s)
+    dr_lidar_noise: tuple[float, float] = (0.0, 0.0)  # m, LiDAR range noise std range
+    dr_lidar_dropout: tuple[float, float] = (0.0, 0.0)  # beam dropout probability range
+    dr_odom_noise: float = 0.0  # m/s, rad/s std on the observed ego velocity
+
     # ---------------------------------------------------------------- opponents
     # Envs are split (per device) into [scripted | pool | self-play]; car 0 always learns, the
     # other cars learn only in self-play envs.
@@ -77,6 +97,12 @@ class Config:
     pool_every: int = 10  # updates between snapshots
     opp_speed: tuple[float, float] = (1.5, 1.5)  # m/s, scripted speed range, drawn per episode
     opp_lookahead: float = 0.6  # m, pure-pursuit lookahead (<= 0.6 m: no apex cutting)
+    # scripted opponents drawn per episode: follow-the-gap (up to the drawn speed) with
+    # probability opp_ftg_prob, else pure pursuit of the raceline shifted laterally by an offset
+    # drawn from U(-opp_offset, opp_offset) m with probability opp_offset_prob (else 0)
+    opp_ftg_prob: float = 0.0
+    opp_offset: float = 0.0
+    opp_offset_prob: float = 0.0
 
     # ---------------------------------------------------------------- PPO
     num_envs: int = 64
@@ -115,7 +141,10 @@ class Config:
     def __post_init__(self):
         if isinstance(self.track, str):
             object.__setattr__(self, "track", (self.track,))
-        for name in ("start_gap", "opp_speed", "hidden", "track"):
+        if isinstance(self.track_pool_families, str):
+            object.__setattr__(self, "track_pool_families", (self.track_pool_families,))
+        for name in ("start_gap", "opp_speed", "hidden", "track", "track_pool_families",
+                     "dr_mu", "dr_mass", "dr_lidar_noise", "dr_lidar_dropout"):
             v = getattr(self, name)
             if isinstance(v, list):
                 object.__setattr__(self, name, tuple(v))
@@ -132,22 +161,25 @@ class Config:
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 err(f"{k} must be an integer >= 1, got {v!r}")
-        v = self.lidar_refine_iterations
-        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            err(f"lidar_refine_iterations must be an integer >= 0, got {v!r}")
+        for k in ("lidar_refine_iterations", "track_pool", "track_pool_seed", "tracks_per_batch",
+                  "track_refresh_every", "dr_delay"):
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                err(f"{k} must be an integer >= 0, got {v!r}")
+        self._validate_pool(err)
         pos = ("max_time", "speed_max", "lr", "adam_eps", "max_grad_norm", "clip_eps",
                "reward_scale", "obs_clip", "opp_lookahead")
         for k in pos:
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
                 err(f"{k} must be a number > 0, got {v!r}")
-        nonneg = ("vf_clip", "vf_coef", "ent_coef", "max_minutes")
+        nonneg = ("vf_clip", "vf_coef", "ent_coef", "max_minutes", "dr_odom_noise", "opp_offset")
         for k in nonneg:
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
                 err(f"{k} must be a number >= 0, got {v!r}")
         for k in ("start_swap_prob", "pursuit_swap_prob", "pursuit_frac", "pool_frac",
-                  "gae_lambda"):
+                  "gae_lambda", "opp_ftg_prob", "opp_offset_prob"):
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                 err(f"{k} must be in [0, 1], got {v!r}")
@@ -166,6 +198,15 @@ class Config:
             v = getattr(self, k)
             if len(v) != 2 or not 0.0 <= v[0] <= v[1]:
                 err(f"{k} must be a pair (lo, hi) with 0 <= lo <= hi, got {v!r}")
+        for k, top in (("dr_mu", None), ("dr_mass", None), ("dr_lidar_noise", None),
+                       ("dr_lidar_dropout", 1.0)):
+            v = getattr(self, k)
+            if (len(v) != 2 or not all(isinstance(x, (int, float)) for x in v)
+                    or not 0.0 <= v[0] <= v[1] or (top is not None and v[1] > top)):
+                err(f"{k} must be a pair (lo, hi) with 0 <= lo <= hi"
+                    + (f" <= {top}" if top is not None else "") + f", got {v!r}")
+        if self.dr_mu[0] <= 0 or self.dr_mass[0] <= 0:
+            err(f"dr_mu and dr_mass must be > 0, got {self.dr_mu!r}, {self.dr_mass!r}")
         if self.opp_speed[1] > self.speed_max:
             err(f"opp_speed {self.opp_speed} exceeds speed_max {self.speed_max}")
         if not self.track or not all(isinstance(t, str) and t for t in self.track):
@@ -186,7 +227,42 @@ class Config:
             err(f"num_minibatches ({self.num_minibatches}) exceeds the rows per device "
                 f"({rows})")
 
+    def _validate_pool(self, err):
+        from jaxrace.tracks.families import FAMILIES
+        from jaxrace.tracks.pool import TRAIN_SEEDS
+
+        bad = [f for f in self.track_pool_families if f not in FAMILIES]
+        if bad:
+            err(f"track_pool_families has unknown families {bad}; known: {', '.join(FAMILIES)}")
+        if self.track_pool_seed + self.track_pool > len(TRAIN_SEEDS):
+            err(f"track_pool_seed + track_pool must stay within the {len(TRAIN_SEEDS)} training "
+                f"seeds, got {self.track_pool_seed} + {self.track_pool}")
+        n = len(self.track) + self.track_pool
+        if self.tracks_per_batch > n:
+            err(f"tracks_per_batch ({self.tracks_per_batch}) exceeds the {n} training tracks "
+                f"(track + track_pool)")
+        if self.track_refresh_every and not 0 < self.tracks_per_batch < n:
+            err("track_refresh_every needs 0 < tracks_per_batch < the number of training tracks "
+                f"({n}): otherwise every track is always active")
+
     # ------------------------------------------------------------------------------------------
+    @property
+    def uses_track_pool(self) -> bool:
+        """Whether the trainer carries its TrackSet in the train state (pool / subset mode)."""
+        return self.track_pool > 0 or self.tracks_per_batch > 0
+
+    @property
+    def sensor_noise(self) -> bool:
+        """Whether the training env simulates sensor noise (EnvConfig.sensor_noise)."""
+        return (self.dr_lidar_noise[1] > 0 or self.dr_lidar_dropout[1] > 0
+                or self.dr_odom_noise > 0)
+
+    def pool_seeds(self) -> range:
+        """The TRAIN_SEEDS of the generated training tracks (empty when track_pool is 0)."""
+        from jaxrace.tracks.pool import TRAIN_SEEDS
+
+        return TRAIN_SEEDS[self.track_pool_seed: self.track_pool_seed + self.track_pool]
+
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls))
@@ -205,7 +281,8 @@ class Config:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> Config:
-        """One of PRESETS ("quick", "cpu", "gpu", "test"), optionally with overrides."""
+        """One of PRESETS ("quick", "cpu", "gpu", "pool", "test", "test_pool"), optionally with
+        overrides."""
         if name not in PRESETS:
             raise ConfigError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
         return cls().replace(**PRESETS[name]).replace(**overrides)
@@ -246,9 +323,18 @@ class Config:
 
 
 # Presets: "quick" shows learning within minutes on a 2-core laptop; "cpu" targets overtaking a
-# 1.5 m/s pure-pursuit car on a 2-core CPU in ~20 min; "gpu" uses thousands of envs.
+# 1.5 m/s pure-pursuit car on a 2-core CPU in ~20 min (one track); "pool" the same budget over
+# a pool of generated tracks with randomisation and varied opponents; "gpu" the pool with
+# thousands of envs on one accelerator.
 # rew_collision = -100: at the env's -5 a pass 2 s sooner pays for a ~20% crash risk, so the
 # policy learns risky passes (docs/decisions.md).
+# domain randomisation and opponent variety of the pool presets
+_RANDOMIZED: dict[str, Any] = {"dr_mu": (0.8, 1.1), "dr_mass": (0.9, 1.15), "dr_delay": 2,
+                               "dr_lidar_noise": (0.0, 0.02), "dr_lidar_dropout": (0.0, 0.05),
+                               "dr_odom_noise": 0.05}
+_VARIED_OPPONENTS: dict[str, Any] = {"opp_ftg_prob": 0.2, "opp_offset": 0.4,
+                                     "opp_offset_prob": 0.5}
+
 PRESETS: dict[str, dict[str, Any]] = {
     # CI-sized: the unit tests' config (scripted + pool + self-play envs, small network)
     "test": {"num_envs": 16, "num_steps": 16, "num_updates": 60, "num_minibatches": 2,
@@ -264,8 +350,25 @@ PRESETS: dict[str, dict[str, Any]] = {
             "start_gap": (1.0, 10.0), "rew_collision": -100.0, "max_minutes": 19.0},
     "gpu": {"num_envs": 4096, "num_steps": 32, "num_updates": 2000, "num_minibatches": 8,
             "update_epochs": 4, "max_time": 30.0, "lr": 3e-4, "chunk_updates": 20,
-            "pursuit_frac": 0.5, "pool_frac": 0.25, "opp_speed": (1.0, 2.5),
-            "rew_collision": -100.0},
+            "pursuit_frac": 0.5, "pool_frac": 0.25, "opp_speed": (0.5, 2.5),
+            "rew_collision": -100.0, "track": ("default", "narrow", "varying", "lab_loop"),
+            "track_pool": 256, "tracks_per_batch": 64, "track_refresh_every": 40,
+            "start_gap": (1.0, 10.0), **_RANDOMIZED, **_VARIED_OPPONENTS},
+    # the issue-13 CPU run: many tracks, randomised car and sensors, varied opponents, <= 20 min
+    "pool": {"num_envs": 256, "num_steps": 32, "num_updates": 1500, "num_minibatches": 5,
+             "update_epochs": 4, "max_time": 40.0, "lr": 3e-4, "chunk_updates": 10,
+             "pursuit_frac": 0.6, "pool_frac": 0.15, "opp_speed": (0.5, 2.5),
+             "start_gap": (1.0, 10.0), "rew_collision": -100.0, "max_minutes": 19.0,
+             "track": ("default",), "track_pool": 64, "tracks_per_batch": 16,
+             "track_refresh_every": 30, **_RANDOMIZED, **_VARIED_OPPONENTS},
+    # CI-sized pool run: three short generated tracks (lab family), two active at a time
+    "test_pool": {"num_envs": 8, "num_steps": 16, "num_updates": 4, "num_minibatches": 2,
+                  "update_epochs": 2, "hidden": (32, 32), "max_time": 4.0, "lr": 1e-3,
+                  "chunk_updates": 2, "pursuit_frac": 0.5, "pool_frac": 0.25, "pool_size": 2,
+                  "pool_every": 2, "anneal_lr": False, "opp_speed": (0.5, 2.5),
+                  "track": ("lab_loop",), "track_pool": 2, "track_pool_families": ("lab",),
+                  "tracks_per_batch": 2, "track_refresh_every": 2, **_RANDOMIZED,
+                  **_VARIED_OPPONENTS},
 }
 
 

@@ -49,10 +49,22 @@ the cluster's auto-detection) in every process before anything touches JAX; `jax
 lists all hosts' devices, `PPO` builds the mesh over the first `num_devices` of them, and the
 train state is created directly sharded by `jax.jit(ppo.init)` (out specs from shard_map), so
 no host ever holds the global env batch. Every process must run the same program.
+
+Training over a track pool (Config.uses_track_pool). The trainer loads the training tracks
+(Config.track plus Config.track_pool generated ones of `jaxrace.tracks.pool`, TRAIN_SEEDS only:
+`load_training_tracks`) on the host; the env batch runs on `tracks_per_batch` of them at a time,
+a TrackSet held in the train state (`TrainState.tracks`, replicated, its packed distance-field
+buffer padded to a fixed capacity: the largest subset's cells) so that the compiled programs
+take it as an input. `PPO.refresh_tracks(state)` (host side, between chunks) swaps in the subset
+of the current refresh period -- drawn deterministically from (seed, update // every), so a
+resumed run gets the same tracks -- with identical shapes (no recompilation) and restarts every
+env's episode on it. Scripted opponents draw per episode: follow-the-gap or pure pursuit with a
+lateral offset (Config.opp_ftg_prob, opp_offset, opp_offset_prob).
 """
 
 from __future__ import annotations
 
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -64,7 +76,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from jaxrace.env import drivers
-from jaxrace.env.core import EnvParams, RaceEnv
+from jaxrace.env.core import EnvParams, RaceEnv, Randomization
 from jaxrace.env.wrappers import VecEnv
 from jaxrace.observation import layout as OL
 from jaxrace.train.config import Config, HyperParams
@@ -85,7 +97,9 @@ __all__ = [
     "TrainState",
     "Transition",
     "compute_gae",
+    "load_training_tracks",
     "make_train",
+    "training_track_paths",
 ]
 
 AXIS = "data"
@@ -103,6 +117,8 @@ class OpponentState:
     pool_count: jax.Array  # () int32 snapshots written so far
     pool_idx: jax.Array  # (n_pool,) int32 slot each pool env replays this episode
     speed: jax.Array  # (n_scripted,) m/s target speed of each scripted env this episode
+    offset: jax.Array  # (n_scripted,) m lateral offset of the pure-pursuit line this episode
+    ftg: jax.Array  # (n_scripted,) bool: follow-the-gap drives this episode
 
 
 @struct.dataclass
@@ -117,6 +133,8 @@ class TrainState:
     key: jax.Array  # (2,) uint32
     update: jax.Array  # () int32 updates done
     hparams: HyperParams
+    tracks: Any = None  # the active TrackSet in track-pool mode (else None: PPO.tracks)
+    track_ids: Any = None  # (tracks_per_batch,) int32 pool indices of `tracks` (pool mode)
 
 
 class Transition(NamedTuple):
@@ -158,13 +176,41 @@ def compute_gae(reward, value, last_value, done, terminated, valid, gamma, lam):
     return adv, adv + value
 
 
+# ------------------------------------------------------------------------------------- tracks
+
+
+def training_track_paths(cfg: Config, workers: int | None = None) -> list[str]:
+    """Map yamls of every track a Config trains on: Config.track (resolved) then the generated
+    pool tracks (made or reused from the cache by `jaxrace.tracks.pool.make_pool`)."""
+    from jaxrace.tracks.pool import make_pool
+    from jaxrace.tracks.registry import resolve_track
+
+    paths = [str(resolve_track(t)) for t in cfg.track]
+    if cfg.track_pool:
+        from jaxrace.tracks.families import FAMILIES
+
+        fams = tuple(cfg.track_pool_families) or FAMILIES
+        w = workers if workers is not None else min(4, os.cpu_count() or 1)
+        paths += [str(p) for p in make_pool(cfg.pool_seeds(), fams, workers=w)]
+    return paths
+
+
+def load_training_tracks(cfg: Config) -> list:
+    """Host TrackData of every training track (`training_track_paths`), in that order."""
+    from jaxrace.tracks.registry import load_track
+
+    return [load_track(p) for p in training_track_paths(cfg)]
+
+
 # ------------------------------------------------------------------------------------- PPO
 
 
 class PPO:
     """The trainer's pure functions for one Config (see the module docstring).
 
-    tracks: a TrackSet to train on (default: load Config.track). All public methods are pure and
+    tracks: a TrackSet to train on (default: load Config.track); in track-pool mode
+    (Config.uses_track_pool) instead None or the list of host TrackData of all training tracks
+    (default: `load_training_tracks`). All public methods but `refresh_tracks` are pure and
     jittable; with num_devices > 1 they are shard_map-wrapped over `self.mesh`.
 
     Per-update metrics (`update` returns a dict of scalars; NaN where no episode ended):
@@ -181,12 +227,15 @@ class PPO:
         if not isinstance(config, Config):
             raise TypeError(f"config must be a jaxrace.config.Config, got {type(config)}")
         self.cfg = cfg = config
-        if tracks is None:
+        self.pool = None  # host TrackData of all training tracks (pool mode)
+        if cfg.uses_track_pool:
+            tracks = self._setup_pool(tracks)
+        elif tracks is None:
             from jaxrace.tracks.registry import load_trackset
 
             tracks, _ = load_trackset(list(cfg.track))
         self.tracks = tracks
-        self.env = RaceEnv(env_config(cfg))
+        self.env = RaceEnv(env_config(cfg, sensor_noise=cfg.sensor_noise))
         self.n = cfg.envs_per_device
         self.n_pp, self.n_pool, self.n_self = cfg.env_split()
         self.A = cfg.num_agents
@@ -194,8 +243,13 @@ class PPO:
         swap = np.full((self.n,), cfg.start_swap_prob, np.float32)
         swap[: self.n_pp] = cfg.pursuit_swap_prob
         per_env_swap = bool(np.any(swap != swap[0]))
+        rnd = Randomization(mu_scale=tuple(cfg.dr_mu), mass_scale=tuple(cfg.dr_mass),
+                            extra_delay_max=int(cfg.dr_delay),
+                            lidar_noise_std=tuple(cfg.dr_lidar_noise),
+                            lidar_dropout=tuple(cfg.dr_lidar_dropout),
+                            odom_noise_std=float(cfg.dr_odom_noise))
         self.base_params = self.env.default_params(tracks, **dict(
-            env_param_kwargs(cfg),
+            env_param_kwargs(cfg), randomization=rnd,
             start_swap_prob=jnp.asarray(swap) if per_env_swap else float(swap[0])))
         axes = None
         if per_env_swap:
@@ -237,6 +291,65 @@ class PPO:
 
         self.init = _init
 
+    # ------------------------------------------------------------------ track pool
+    def _setup_pool(self, tracks):
+        """Host pool, active-set size and buffer capacity; returns the first active TrackSet."""
+        from jaxrace.tracks.registry import TrackData, packed_cells, stack_tracks
+
+        cfg = self.cfg
+        if tracks is None:
+            tracks = load_training_tracks(cfg)
+        if not (isinstance(tracks, (list, tuple)) and tracks
+                and all(isinstance(t, TrackData) for t in tracks)):
+            raise TypeError("in track-pool mode (Config.track_pool / tracks_per_batch) PPO takes "
+                            "the host TrackData list of all training tracks (or None to load "
+                            f"them), got {type(tracks).__name__}")
+        self.pool = list(tracks)
+        self.num_active = cfg.tracks_per_batch or len(self.pool)
+        if self.num_active > len(self.pool):
+            raise ValueError(f"tracks_per_batch={self.num_active} exceeds the {len(self.pool)} "
+                             "training tracks")
+        cells = sorted((packed_cells(t) for t in self.pool), reverse=True)
+        self.track_capacity = int(sum(cells[: self.num_active]))
+        self._stack = lambda ids: stack_tracks([self.pool[i] for i in ids],
+                                               capacity=self.track_capacity)
+        self._active_ids = self.track_subset(0)
+        return self._stack(self._active_ids)
+
+    def track_subset(self, period: int) -> np.ndarray:
+        """(tracks_per_batch,) sorted pool indices active in refresh period `period` (all the
+        tracks when tracks_per_batch is 0 or the pool; deterministic in (seed, period))."""
+        n = len(self.pool)
+        if self.num_active >= n:
+            return np.arange(n, dtype=np.int32)
+        rng = np.random.default_rng([int(self.cfg.seed), int(period), 13])
+        return np.sort(rng.choice(n, self.num_active, replace=False)).astype(np.int32)
+
+    def refresh_tracks(self, state: TrainState) -> TrainState:
+        """Host side, between chunks: the state on the track subset of its refresh period
+        (update // track_refresh_every), every env restarting its episode there; the same
+        state when that subset is already active or refreshing is off. Shapes never change."""
+        cfg = self.cfg
+        if self.pool is None or not cfg.track_refresh_every:
+            return state
+        from jaxrace.train.checkpoint import host_copy, put_global
+
+        upd = np.asarray(host_copy(state.update))
+        if upd.ndim:
+            raise ValueError("refresh_tracks takes one TrainState, not a batch (a sweep)")
+        ids = self.track_subset(int(upd) // cfg.track_refresh_every)
+        if np.array_equal(ids, np.asarray(host_copy(state.track_ids))):
+            return state
+        new = (jax.tree.map(np.asarray, self._stack(ids)), ids,
+               np.ones(state.env_state.done.shape, bool))
+        old = (state.tracks, state.track_ids, state.env_state.done)
+        if self.sharded:
+            new = put_global(new, jax.tree.map(lambda x: x.sharding, old))
+        else:  # uncommitted, as jitted outputs are: the same compiled program takes them
+            new = jax.device_put(new)
+        return state.replace(tracks=new[0], track_ids=new[1],
+                             env_state=state.env_state.replace(done=new[2]))
+
     # ------------------------------------------------------------------ helpers
     def _shard(self, fn, in_specs, out_specs):
         return jax.shard_map(fn, mesh=self.mesh, in_specs=in_specs, out_specs=out_specs,
@@ -250,8 +363,11 @@ class PPO:
             return jax.random.fold_in(key, jax.lax.axis_index(AXIS))
         return key
 
-    def env_params(self, hp: HyperParams) -> EnvParams:
-        return self.base_params.replace(rewards=hp.rewards)
+    def env_params(self, hp: HyperParams, tracks=None) -> EnvParams:
+        """The env params of a rollout: the Config's, with the traced reward weights and (pool
+        mode) the state's active TrackSet."""
+        p = self.base_params.replace(rewards=hp.rewards)
+        return p if tracks is None else p.replace(tracks=tracks)
 
     def rows(self, x):
         """(N, A, ...) per-car data -> (R, ...) learner rows."""
@@ -277,7 +393,7 @@ class PPO:
         opt_state = self.tx.init(params)
         # A zeroed env state flagged done: the first rollout step resets every env (an invalid,
         # masked transition), so no separate reset program has to be compiled.
-        abstract = jax.eval_shape(self.venv.reset, k_env, self.env_params(hp))[1]
+        abstract = jax.eval_shape(self.venv.reset, k_env, self.env_params(hp, self.tracks))[1]
         env_state = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), abstract)
         env_state = env_state.replace(done=jnp.ones_like(env_state.done))
         k_speed = self._local_key(k_opp)
@@ -287,14 +403,29 @@ class PPO:
                 lambda x: jnp.broadcast_to(x, (cfg.pool_size,) + x.shape), t)
             pool_params = stack(params)
             pool_norm = stack(RunningStats.create())
-        lo, hi = cfg.opp_speed
+        speed, offset, ftg = self._draw_scripted(k_speed)
         opp = OpponentState(
             pool_params=pool_params, pool_norm=pool_norm, pool_count=jnp.ones((), jnp.int32),
-            pool_idx=jnp.zeros((self.n_pool,), jnp.int32),
-            speed=jax.random.uniform(k_speed, (self.n_pp,), minval=lo, maxval=hi))
+            pool_idx=jnp.zeros((self.n_pool,), jnp.int32), speed=speed, offset=offset, ftg=ftg)
+        tracks = track_ids = None
+        if self.pool is not None:
+            tracks, track_ids = self.tracks, jnp.asarray(self._active_ids)
         return TrainState(params=params, opt_state=opt_state, obs_norm=RunningStats.create(),
                           env_state=env_state, opp=opp, key=k_state,
-                          update=jnp.zeros((), jnp.int32), hparams=hp)
+                          update=jnp.zeros((), jnp.int32), hparams=hp, tracks=tracks,
+                          track_ids=track_ids)
+
+    def _draw_scripted(self, key):
+        """Per-episode draws of the scripted opponents: (speed m/s, offset m, follow-the-gap)."""
+        cfg = self.cfg
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        n = (self.n_pp,)
+        lo, hi = cfg.opp_speed
+        speed = jax.random.uniform(k1, n, minval=lo, maxval=hi)
+        offset = jax.random.uniform(k2, n, minval=-cfg.opp_offset, maxval=cfg.opp_offset)
+        offset = jnp.where(jax.random.bernoulli(k3, cfg.opp_offset_prob, n), offset, 0.0)
+        ftg = jax.random.bernoulli(k4, cfg.opp_ftg_prob, n)
+        return speed, offset, ftg
 
     def _state_specs(self):
         self._collective = False  # per-device shapes, traced outside shard_map
@@ -309,8 +440,10 @@ class PPO:
             params=rep(abstract.params), opt_state=rep(abstract.opt_state),
             obs_norm=rep(abstract.obs_norm), env_state=shard(abstract.env_state),
             opp=OpponentState(pool_params=rep(o.pool_params), pool_norm=rep(o.pool_norm),
-                              pool_count=P(), pool_idx=P(AXIS), speed=P(AXIS)),
-            key=P(), update=P(), hparams=rep(abstract.hparams))
+                              pool_count=P(), pool_idx=P(AXIS), speed=P(AXIS), offset=P(AXIS),
+                              ftg=P(AXIS)),
+            key=P(), update=P(), hparams=rep(abstract.hparams), tracks=rep(abstract.tracks),
+            track_ids=rep(abstract.track_ids))
 
     def state_shardings(self):
         """NamedShardings of a TrainState (None when not sharded), e.g. to device_put a loaded one."""
@@ -323,9 +456,17 @@ class PPO:
     def _opponent_actions(self, ts: TrainState, env_state, obs, opp: OpponentState, act, key):
         cfg = self.cfg
         if self.n_pp:
+            dp = self._driver_params
+            if ts.tracks is not None:
+                dp = dp.replace(tracks=ts.tracks)
             st = jax.tree.map(lambda x: x[: self.n_pp], env_state)
-            pp = jax.vmap(drivers.pure_pursuit, (0, None, None, 0))(
-                st, self._driver_params, cfg.opp_lookahead, opp.speed)
+            pp = jax.vmap(drivers.pure_pursuit, (0, None, None, 0, 0))(
+                st, dp, cfg.opp_lookahead, opp.speed, opp.offset)
+            if cfg.opp_ftg_prob > 0:
+                v = opp.speed[:, None]
+                ftg = drivers.follow_the_gap(obs[: self.n_pp], dp, speed_max=v,
+                                             speed_min=jnp.minimum(0.5, v))
+                pp = jnp.where(opp.ftg[:, None, None], ftg, pp)
             act = act.at[: self.n_pp, 1:].set(pp[:, 1:])
         if self.n_pool:
             lo, hi = self.n_pp, self.n_pp + self.n_pool
@@ -346,9 +487,11 @@ class PPO:
     def _resample_opponents(self, opp: OpponentState, done, key):
         k1, k2 = jax.random.split(key)
         if self.n_pp:
-            lo, hi = self.cfg.opp_speed
-            new = jax.random.uniform(k1, (self.n_pp,), minval=lo, maxval=hi)
-            opp = opp.replace(speed=jnp.where(done[: self.n_pp], new, opp.speed))
+            d = done[: self.n_pp]
+            speed, offset, ftg = self._draw_scripted(k1)
+            opp = opp.replace(speed=jnp.where(d, speed, opp.speed),
+                              offset=jnp.where(d, offset, opp.offset),
+                              ftg=jnp.where(d, ftg, opp.ftg))
         if self.n_pool:
             filled = jnp.minimum(opp.pool_count, self.cfg.pool_size)
             new = jax.random.randint(k2, (self.n_pool,), 0, filled)
@@ -387,7 +530,7 @@ class PPO:
     def _rollout(self, ts: TrainState, key):
         cfg = self.cfg
         hp = ts.hparams
-        env_params = self.env_params(hp)
+        env_params = self.env_params(hp, ts.tracks)
         norm = ts.obs_norm
 
         def step(carry, k):
