@@ -129,3 +129,92 @@ def test_closed_loop_true_arm_matches_the_env(ring_policy, ring_yaml):
     assert tr["pose"].shape[1:] == (2, 3) and tr["est_ok"].shape[0] == tr["pose"].shape[0]
     with pytest.raises(ValueError, match="opponent_state"):
         E.run_closed_loop(env, envp, opp, ring_policy, keys, "guessed")
+
+
+# ------------------------------------------------------------------------------ track bands
+
+
+def test_band_definitions_on_hand_made_rows():
+    assert [E.band_of(w) for w in (0.8, 1.1999, 1.2, 1.99, 2.0, 3.0)] == [
+        "< 1.2 m", "< 1.2 m", "1.2-2 m", "1.2-2 m", "> 2 m", "> 2 m"]
+    assert [E.band_of(x, E.LENGTH_BANDS) for x in (12.0, 30.0, 99.9, 100.0, 400.0)] == [
+        "< 30 m", "30-100 m", "30-100 m", "> 100 m", "> 100 m"]
+    with pytest.raises(ValueError, match="none of the bands"):
+        E.band_of(-1.0)
+
+    def row(track, width, trained, eps, success, coll):
+        return dict(track=track, label="policy", opponent="pure_pursuit:1.5", width_m=width,
+                    length_m=50.0, trained=trained, episodes=eps, overtake_success=success,
+                    collision_rate=coll, solo_lap_ratio=None)
+
+    rows = [row("a", 1.0, False, 10, 1.0, 0.0), row("b", 1.1, False, 30, 0.5, 0.2),
+            row("c", 1.0, True, 20, 0.9, 0.1), row("d", 1.5, False, 10, 0.0, 1.0),
+            row("e", 2.5, True, 40, 1.0, 0.0)]
+    got = E.band_summary(rows)
+    assert [(g["band"], g["trained"], g["tracks"]) for g in got] == [
+        ("< 1.2 m", True, 1), ("< 1.2 m", False, 2), ("1.2-2 m", False, 1), ("> 2 m", True, 1)]
+    narrow_held = got[1]
+    assert narrow_held["episodes"] == 40 and narrow_held["track_names"] == ["a", "b"]
+    assert narrow_held["overtake_success"] == pytest.approx((10 * 1.0 + 30 * 0.5) / 40)
+    assert narrow_held["collision_rate"] == pytest.approx(30 * 0.2 / 40)
+    assert "width_m" not in narrow_held and narrow_held["solo_lap_ratio"] is None
+    by_len = E.band_summary(rows, E.LENGTH_BANDS, "length_m")
+    assert [(g["band"], g["trained"], g["episodes"]) for g in by_len] == [
+        ("30-100 m", True, 60), ("30-100 m", False, 50)]
+
+
+def test_track_features_and_shared_folder(ring_yaml, tmp_path):
+    import dataclasses
+
+    from jaxrace.tracks.registry import load_track
+
+    td = load_track(ring_yaml)
+    f = E.track_features(td)
+    assert f["width_m"] == pytest.approx(2.2) and f["width_min_m"] == pytest.approx(2.2)
+    assert f["length_m"] == pytest.approx(2 * np.pi * 6.0, rel=1e-3)
+    # a centerline without widths: twice the distance field at its points (the ring's centre)
+    bare = dataclasses.replace(td, centerline=td.centerline * np.array([1, 1, 0, 0]))
+    assert E.track_features(bare)["width_m"] == pytest.approx(2.2, abs=0.1)
+    info = E.track_row_info(td, ring_yaml, [str(ring_yaml)], "given")
+    assert info["trained"] and info["width_band"] == "> 2 m" and info["length_band"] == "30-100 m"
+    assert not E.track_row_info(td, ring_yaml, [], "shared")["trained"]
+    # the shared folder: sub-folders whose map yaml has a reference line beside it
+    root = tmp_path / "tracks"
+    for name, files in (("A", ("A_map.yaml", "A_raceline.csv")), ("B", ("B_map.yaml",)),
+                        ("C", ("C_map.yaml", "C_centerline.csv"))):
+        (root / name).mkdir(parents=True)
+        for fn in files:
+            (root / name / fn).write_text("")
+    yamls, folder = E.shared_track_yamls(root)
+    assert folder == root and [y.parent.name for y in yamls] == ["A", "C"]
+    assert E.shared_track_yamls(tmp_path / "absent") == ([], tmp_path / "absent")
+
+
+def test_script_bands_trained_and_held_out(ring_yaml, tmp_path, capsys):
+    """jaxrace-evaluate over two tracks (the run's own ring and a narrow ring from a shared
+    folder): rows say trained / held-out and their band; the report and the JSON have the band
+    summaries; an absent shared folder is skipped with a note."""
+    from conftest import make_ring_track
+    from test_policy import _save
+
+    from jaxrace.cli import evaluate
+
+    shared = tmp_path / "shared"
+    make_ring_track(shared / "thin", radius=5.0, width=1.0, name="thin")
+    cfg = Config.preset("test").replace(track=(str(ring_yaml),), max_time=1.0)
+    _save(tmp_path / "run" / "checkpoint", cfg)
+    out = tmp_path / "ev"
+    args = [str(tmp_path / "run"), "--episodes", "2", "--solo-episodes", "0", "--no-pictures",
+            "--out", str(out), "--track", str(ring_yaml)]
+    assert evaluate.main(args + ["--shared-tracks", str(shared)]) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = {r["track"]: r for r in last["per_track"]}
+    assert rows["ring_map"]["trained"] is True and rows["ring_map"]["width_band"] == "> 2 m"
+    assert rows["thin_map"]["trained"] is False and rows["thin_map"]["width_band"] == "< 1.2 m"
+    assert [(b["band"], b["trained"]) for b in last["width_bands"]] == [
+        ("< 1.2 m", False), ("> 2 m", True)]
+    md = (out / "report.md").read_text()
+    assert "Summary by width band" in md and "held-out" in md and "Summary by length band" in md
+    assert evaluate.main(args + ["--shared-tracks", str(tmp_path / "nowhere")]) == 0
+    err = capsys.readouterr().err
+    assert "--shared-tracks" in err and "skipped" in err
