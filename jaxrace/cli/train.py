@@ -296,6 +296,7 @@ def main(argv=None) -> int:
     tracks, track_data = load_trackset(list(cfg.track))
     ppo = PPO(cfg, None if cfg.uses_track_pool else tracks)  # a pool loads its own
     t_start = time.perf_counter()
+    runs.barrier("start")
     if resume_dir:
         state, meta = ckpt.restore(resume_dir, ppo)
         log(f"resumed {resume_dir} at update {meta['update']}")
@@ -382,6 +383,7 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
             return state, jax.tree.map(lambda *x: np.stack(x), *ckpt.host_copy(ms))
     compile_s = time.perf_counter() - t0
     log(f"compiled in {compile_s:.1f} s")
+    runs.barrier("compiled")  # all processes meet before the first collective
 
     stop_at = planned if args.max_updates is None else min(planned, done + args.max_updates)
     bar = None

@@ -31,6 +31,7 @@ __all__ = [
     "RunError",
     "RunLock",
     "append_rows",
+    "barrier",
     "budget_stop",
     "claim",
     "has_run",
@@ -55,6 +56,27 @@ def is_writer() -> bool:
     import jax
 
     return jax.process_index() == 0
+
+
+_BARRIERS = [0]
+
+
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+    """Wait until every process of a multi-process job reaches this point (no-op alone).
+
+    Uses the coordination service of jax.distributed (no device collective), so processes
+    whose compiles finish at different times meet before the first collective, whose own
+    rendezvous (the CPU collectives' context) waits only ~30 s.
+    """
+    import jax
+
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the client has no public handle
+
+    _BARRIERS[0] += 1
+    distributed.global_state.client.wait_at_barrier(f"jaxrace-{name}-{_BARRIERS[0]}",
+                                                    int(timeout_s * 1000))
 
 
 def has_run(folder) -> bool:

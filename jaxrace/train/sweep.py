@@ -14,8 +14,9 @@ works under a vmapped lr because the schedule is a unit-LR optax transform multi
 traced lr. Static fields (num_envs, network size, ...) need separate runs.
 
 Runs are trained in batches (`batch_size` runs per program, default all); a batch's run axis is
-split over a 1-D mesh of `devices` local devices (padded to a multiple of them), so a sweep
-spreads over several GPUs (or forced CPU devices). With `out_dir` every (setting, seed) run is
+split into `devices` equal slices (padded to a multiple), one per local device, each running
+the same vmapped program at the same time, so a sweep spreads over several GPUs (or forced CPU
+devices). The runs are independent, so no cross-device program is needed. With `out_dir` every (setting, seed) run is
 written, when its batch ends, as a normal run folder ``out_dir/runs/<setting>_seed<k>/``
 (config.json with the setting and seed applied, checkpoint/, metrics.csv: what jaxrace-train
 writes, so jaxrace-evaluate / jaxrace-export / jaxrace-train --resume accept it). A restarted
@@ -154,15 +155,12 @@ def _claim_sweep(out: Path, cfg: Config, settings, seeds) -> object:
     return lock
 
 
-def _mesh_sharding(devices: int):
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
-
+def _local_devices(devices: int) -> list:
     devs = jax.local_devices()
     if devices > len(devs):
         raise ConfigError(f"devices={devices} but only {len(devs)} local JAX devices exist (on "
                           f"CPU set XLA_FLAGS=--xla_force_host_platform_device_count=N)")
-    return NamedSharding(Mesh(np.asarray(devs[:devices]), ("runs",)), P("runs"))
+    return devs[:devices]
 
 
 def _train_batch(ppo, cfg: Config, hps: list, seeds: list[int], devices: int, bar):
@@ -172,32 +170,34 @@ def _train_batch(ppo, cfg: Config, hps: list, seeds: list[int], devices: int, ba
     hps, seeds = hps + [hps[-1]] * pad, seeds + [seeds[-1]] * pad
     hp = jax.tree.map(lambda *x: jnp.stack(x), *hps)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    init, chunk = jax.vmap(ppo.init), lambda k: jax.vmap(lambda s: ppo.train_chunk(s, k))
-    if devices > 1:  # each device runs the vmapped program on its slice of the run axis
-        sh = _mesh_sharding(devices)
-        keys, hp = jax.device_put((keys, hp), sh)
-        split = lambda f: jax.shard_map(f, mesh=sh.mesh, in_specs=sh.spec, out_specs=sh.spec,
-                                        check_vma=False)
-    else:
-        split = lambda f: f
-    state = jax.jit(split(init))(keys, hp)
+    # the run axis in `devices` equal slices, one per local device, each the same vmapped
+    # program dispatched asynchronously (no cross-device program: the runs are independent)
+    devs = _local_devices(devices)
+    per = len(seeds) // devices
+    part = lambda x, d: jax.device_put(x[d * per:(d + 1) * per], devs[d])
+    init = jax.jit(jax.vmap(ppo.init))
+    states = [init(part(keys, d), jax.tree.map(lambda x, d=d: part(x, d), hp))
+              for d in range(devices)]
     chunks: dict[int, object] = {}
     out: list[dict] = []
     done = 0
     while done < cfg.num_updates:
         k = min(cfg.chunk_updates, cfg.num_updates - done)
         if k not in chunks:
-            chunks[k] = jax.jit(split(chunk(k)))
-        state, m = chunks[k](state)
-        out.append(jax.device_get(m))
+            chunks[k] = jax.jit(jax.vmap(lambda s, k=k: ppo.train_chunk(s, k)))
+        res = [chunks[k](st) for st in states]  # all devices run at once
+        states = [r[0] for r in res]
+        ms = jax.device_get([r[1] for r in res])
+        out.append({key: np.concatenate([m[key] for m in ms]) for key in ms[0]})
         done += k
         if bar is not None:
             r = out[-1]["return"]
             bar.update(k)
             bar.set_postfix(ret=f"{np.nanmean(r) if np.isfinite(r).any() else float('nan'):.1f}")
+    placed = len({next(iter(st.key.devices())) for st in states})
+    state = jax.tree.map(lambda *x: np.concatenate(x), *jax.device_get(states))
     metrics = {key: np.concatenate([o[key] for o in out], axis=1)[:b] for key in out[0]}
-    placed = len(state.key.sharding.device_set)
-    host = jax.tree.map(lambda x: np.asarray(x)[:b], jax.device_get(state))
+    host = jax.tree.map(lambda x: np.asarray(x)[:b], state)
     return host, metrics, placed
 
 
