@@ -108,3 +108,24 @@ def test_pool_checkpoint_round_trip(pool_run, tmp_path):
     np.testing.assert_array_equal(np.asarray(back.track_ids), np.asarray(st.track_ids))
     np.testing.assert_array_equal(np.asarray(back.tracks.sdf), np.asarray(st.tracks.sdf))
     np.testing.assert_array_equal(np.asarray(back.opp.offset), np.asarray(st.opp.offset))
+
+
+def test_safe_offset_pulls_the_line_off_the_walls():
+    """An offset line keeps its offset where there is room and is pulled in to the raceline at a
+    wall (the default track, 2.2 m wide)."""
+    import jax.numpy as jnp
+
+    from jaxrace.env.core import EnvConfig, RaceEnv
+    from jaxrace.tracks.registry import load_trackset
+    from jaxrace.train.ppo import OFFSET_CLEARANCE, safe_offset
+
+    ts, _ = load_trackset(["default"])
+    env = RaceEnv(EnvConfig(num_agents=2))
+    st = env.reset_state(jax.random.PRNGKey(0), env.default_params(ts))
+    assert np.all(np.asarray(safe_offset(st, ts, jnp.float32(0.0))) == 0.0)
+    left = np.asarray(safe_offset(st, ts, jnp.float32(0.1)))
+    right = np.asarray(safe_offset(st, ts, jnp.float32(-0.1)))
+    assert np.all((left >= 0) & (left <= 0.1) & (right <= 0) & (right >= -0.1))
+    assert np.all(np.maximum(left, -right) > 0)  # one side has room (the track is 2.2 m wide)
+    assert np.all(np.asarray(safe_offset(st, ts, jnp.float32(3.0))) == 0.0)  # in the wall
+    assert OFFSET_CLEARANCE > 0

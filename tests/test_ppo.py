@@ -129,7 +129,7 @@ def test_lidar_budget_default_and_old_configs():
                            "start_gap=2,8"])
     assert got == {"lr": 1e-4, "hidden": (64, 32), "anneal_lr": False, "track": ("a", "b"),
                    "start_gap": (2.0, 8.0)}
-    for name in ("quick", "cpu", "gpu", "test"):
+    for name in ("quick", "cpu", "gpu", "test", "pool", "test_pool"):
         c = Config.preset(name)
         assert Config.from_dict(c.to_dict()) == c
     assert Config(track="default").track == ("default",)

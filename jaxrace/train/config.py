@@ -328,7 +328,8 @@ class Config:
 # thousands of envs on one accelerator.
 # rew_collision = -100: at the env's -5 a pass 2 s sooner pays for a ~20% crash risk, so the
 # policy learns risky passes (docs/decisions.md).
-# domain randomisation and opponent variety of the pool presets
+# domain randomisation and opponent variety of the pool presets (their start gaps stay below the
+# ~10 m laps of the lab family, so the car ahead never starts just behind the other)
 _RANDOMIZED: dict[str, Any] = {"dr_mu": (0.8, 1.1), "dr_mass": (0.9, 1.15), "dr_delay": 2,
                                "dr_lidar_noise": (0.0, 0.02), "dr_lidar_dropout": (0.0, 0.05),
                                "dr_odom_noise": 0.05}
@@ -353,12 +354,12 @@ PRESETS: dict[str, dict[str, Any]] = {
             "pursuit_frac": 0.5, "pool_frac": 0.25, "opp_speed": (0.5, 2.5),
             "rew_collision": -100.0, "track": ("default", "narrow", "varying", "lab_loop"),
             "track_pool": 256, "tracks_per_batch": 64, "track_refresh_every": 40,
-            "start_gap": (1.0, 10.0), **_RANDOMIZED, **_VARIED_OPPONENTS},
+            "start_gap": (1.0, 8.0), **_RANDOMIZED, **_VARIED_OPPONENTS},
     # the issue-13 CPU run: many tracks, randomised car and sensors, varied opponents, <= 20 min
     "pool": {"num_envs": 256, "num_steps": 32, "num_updates": 1500, "num_minibatches": 5,
              "update_epochs": 4, "max_time": 40.0, "lr": 3e-4, "chunk_updates": 10,
              "pursuit_frac": 0.6, "pool_frac": 0.15, "opp_speed": (0.5, 2.5),
-             "start_gap": (1.0, 10.0), "rew_collision": -100.0, "max_minutes": 19.0,
+             "start_gap": (1.0, 8.0), "rew_collision": -100.0, "max_minutes": 19.0,
              "track": ("default",), "track_pool": 64, "tracks_per_batch": 16,
              "track_refresh_every": 30, **_RANDOMIZED, **_VARIED_OPPONENTS},
     # CI-sized pool run: three short generated tracks (lab family), two active at a time

@@ -99,6 +99,7 @@ __all__ = [
     "compute_gae",
     "load_training_tracks",
     "make_train",
+    "safe_offset",
     "training_track_paths",
 ]
 
@@ -200,6 +201,28 @@ def load_training_tracks(cfg: Config) -> list:
     from jaxrace.tracks.registry import load_track
 
     return [load_track(p) for p in training_track_paths(cfg)]
+
+
+OFFSET_CLEARANCE = 0.3  # m of wall distance below which an offset line is pulled in
+
+
+def safe_offset(state, tracks, offset):
+    """(A,) lateral offsets (m) of one env's cars that keep an offset pure-pursuit line off the
+    walls: `offset` scaled by clip((d - c) / c, 0, 1), d the distance field (m) at the point
+    `offset` m beside the raceline at each car's arc length, c = OFFSET_CLEARANCE (0 at the
+    wall, the full offset from 2c of free room)."""
+    from jaxrace.observation.builder import line_heading_at, line_points_at
+    from jaxrace.tracks.registry import distance_at
+
+    line = tracks.line_xy[state.track_id]
+    length = tracks.length[state.track_id]
+    p = line_points_at(jnp, line, length, state.s)
+    psi = line_heading_at(jnp, line, length, state.s)
+    off = jnp.broadcast_to(offset, state.s.shape)
+    q = p + off[:, None] * jnp.stack([-jnp.sin(psi), jnp.cos(psi)], -1)
+    d = distance_at(tracks, state.track_id, q)
+    c = OFFSET_CLEARANCE
+    return off * jnp.clip((d - c) / c, 0.0, 1.0)
 
 
 # ------------------------------------------------------------------------------------- PPO
@@ -460,8 +483,11 @@ class PPO:
             if ts.tracks is not None:
                 dp = dp.replace(tracks=ts.tracks)
             st = jax.tree.map(lambda x: x[: self.n_pp], env_state)
+            offset = opp.offset
+            if cfg.opp_offset > 0:
+                offset = jax.vmap(safe_offset, (0, None, 0))(st, dp.tracks, offset)
             pp = jax.vmap(drivers.pure_pursuit, (0, None, None, 0, 0))(
-                st, dp, cfg.opp_lookahead, opp.speed, opp.offset)
+                st, dp, cfg.opp_lookahead, opp.speed, offset)
             if cfg.opp_ftg_prob > 0:
                 v = opp.speed[:, None]
                 ftg = drivers.follow_the_gap(obs[: self.n_pp], dp, speed_max=v,
