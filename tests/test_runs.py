@@ -188,7 +188,8 @@ def test_help_lists_every_option(cli, capsys):
 def test_budgeted_run_resumed_stops_where_it_ended(tmp_path):
     """A budget that leaves room for no more than the first update: the run plans to end at
     update 1 (saved in the checkpoint); resuming it stops there instead of training on to
-    num_updates with the LR at 0. An explicit new num_updates re-targets the end."""
+    num_updates with the LR at 0. (An explicit new num_updates re-targets the end: see
+    tests/test_ppo.py's interrupt-and-resume test.)"""
     run = tmp_path / "budget"
     r = _last_json(_train("--preset", "test", "--out", run, "--no-plot", "--set",
                           "num_updates=400", "chunk_updates=1", "max_minutes=0.001"))
@@ -199,9 +200,6 @@ def test_budgeted_run_resumed_stops_where_it_ended(tmp_path):
     r2 = _last_json(_train("--resume", run, "--no-plot"))
     assert r2["updates"] == 1 and r2["planned_updates"] == 1
     assert runs.read_rows(run / "metrics.csv") == rows
-    r3 = _last_json(_train("--resume", run, "--no-plot", "--set", "num_updates=2"))
-    assert r3["updates"] == 2 and r3["planned_updates"] == 2
-    assert len(runs.read_rows(run / "metrics.csv")) == 2
 
 
 def test_keep_last_and_best(tmp_path):

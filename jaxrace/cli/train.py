@@ -287,8 +287,10 @@ def main(argv=None) -> int:
     writer = runs.is_writer()
     into_same = resume_dir is not None and into_same_dir(resume_dir, out)
     # checks first: the folder, the tracks, the checkpoint; nothing is written before they pass
-    if writer and runs.has_run(out) and not (into_same or args.overwrite):
-        runs.claim(out, resume=False, overwrite=False)  # raises RunError naming the fix
+    if writer:
+        runs.RunLock(out).check()
+        if runs.has_run(out) and not (into_same or args.overwrite):
+            runs.claim(out, resume=False, overwrite=False)  # raises RunError naming the fix
     from jaxrace.tracks.registry import load_trackset
     from jaxrace.train.ppo import PPO
 

@@ -120,6 +120,17 @@ class RunLock:
             return False
         return False
 
+    def _busy(self) -> RunError:
+        pid, host = self._holder()
+        return RunError(f"run folder {self.path.parent} is in use by another process (pid {pid} "
+                        f"on {host or 'unknown host'}; lock file {self.path}); wait for it to "
+                        f"finish or choose another --out")
+
+    def check(self) -> None:
+        """Raise RunError now if a live process holds the lock (a cheap early check)."""
+        if self.path.exists() and not self._stale():
+            raise self._busy()
+
     def acquire(self) -> RunLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         for _ in range(3):
@@ -132,10 +143,7 @@ class RunLock:
                     except FileNotFoundError:
                         pass
                     continue
-                pid, host = self._holder()
-                raise RunError(f"run folder {self.path.parent} is in use by another process "
-                               f"(pid {pid} on {host or 'unknown host'}; lock file {self.path}); "
-                               f"wait for it to finish or choose another --out") from None
+                raise self._busy() from None
             with os.fdopen(fd, "w") as f:
                 f.write(f"{os.getpid()} {socket.gethostname()} {time.time():.0f}\n")
             self.held = True
