@@ -139,8 +139,15 @@ def main(argv=None) -> int:
     n_runs = len(settings) * args.seeds
     batch = args.batch or n_runs
     devices = args.devices or max(1, min(jax.local_device_count(), batch))
-    res = run_sweep(cfg, settings, args.seeds, progress=not args.no_progress, out_dir=args.out,
-                    batch_size=batch, devices=devices, max_batches=args.max_batches)
+    try:
+        res = run_sweep(cfg, settings, args.seeds, progress=not args.no_progress,
+                        out_dir=args.out, batch_size=batch, devices=devices,
+                        max_batches=args.max_batches)
+    except KeyboardInterrupt:
+        done = sum(1 for f in Path(args.out).glob("runs/*/checkpoint/meta.json"))
+        print(f"\ninterrupted: {done} of {n_runs} run folders finished in {args.out}; rerun the "
+              f"same command to train the rest", file=sys.stderr)
+        return 130
     summary = {"runs": n_runs, "settings": len(settings), "seeds": args.seeds,
                "trained": len(res.trained), "skipped": len(res.skipped),
                "pending": len(res.pending), "devices": devices, "batch": batch,
