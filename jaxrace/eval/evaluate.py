@@ -168,11 +168,9 @@ def solo_horizon(track_data, speed_cap: float) -> float:
 def _raceline_action(state, envp: EnvParams, i: int, lookahead: float, cap):
     """The reference driver for car i: pure pursuit at the raceline's speed at the lookahead
     point, clipped to `cap` m/s."""
-    ts = envp.tracks
-    n = ts.num_points
-    ds = ts.length[state.track_id] / n
-    j = jnp.round((state.s + lookahead) / ds).astype(jnp.int32) % n
-    v = jnp.minimum(ts.line_v[state.track_id][j], cap)
+    from jaxrace.train.ppo import profile_speed
+
+    v = jnp.minimum(profile_speed(state, envp.tracks, lookahead), cap)
     return drivers.pure_pursuit(state, envp, lookahead, v)[i]
 
 

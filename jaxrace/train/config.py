@@ -352,8 +352,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "gpu": {"num_envs": 4096, "num_steps": 32, "num_updates": 2000, "num_minibatches": 8,
             "update_epochs": 4, "max_time": 30.0, "lr": 3e-4, "chunk_updates": 20,
             "pursuit_frac": 0.5, "pool_frac": 0.25, "opp_speed": (0.5, 2.5),
-            "rew_collision": -100.0, "track": ("default", "narrow", "varying", "lab_loop"),
-            "track_pool": 256, "tracks_per_batch": 64, "track_refresh_every": 40,
+            "rew_collision": -100.0, "track": ("default",),
+            "track_pool": 256, "tracks_per_batch": 32, "track_refresh_every": 20,
             "start_gap": (1.0, 8.0), **_RANDOMIZED, **_VARIED_OPPONENTS},
     # the issue-13 CPU run: many tracks, randomised car and sensors, varied opponents, <= 20 min
     "pool": {"num_envs": 256, "num_steps": 32, "num_updates": 1500, "num_minibatches": 5,

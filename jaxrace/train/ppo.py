@@ -59,7 +59,9 @@ take it as an input. `PPO.refresh_tracks(state)` (host side, between chunks) swa
 of the current refresh period -- drawn deterministically from (seed, update // every), so a
 resumed run gets the same tracks -- with identical shapes (no recompilation) and restarts every
 env's episode on it. Scripted opponents draw per episode: follow-the-gap or pure pursuit with a
-lateral offset (Config.opp_ftg_prob, opp_offset, opp_offset_prob).
+lateral offset (Config.opp_ftg_prob, opp_offset, opp_offset_prob), pulled in where the offset
+line nears a wall (`safe_offset`), at the drawn speed capped by the raceline's speed profile
+(`profile_speed`).
 """
 
 from __future__ import annotations
@@ -99,6 +101,7 @@ __all__ = [
     "compute_gae",
     "load_training_tracks",
     "make_train",
+    "profile_speed",
     "safe_offset",
     "training_track_paths",
 ]
@@ -204,6 +207,15 @@ def load_training_tracks(cfg: Config) -> list:
 
 
 OFFSET_CLEARANCE = 0.3  # m of wall distance below which an offset line is pulled in
+
+
+def profile_speed(state, tracks, lookahead):
+    """(A,) m/s: the raceline's speed profile at `lookahead` m ahead of each car's arc length
+    (nearest resampled point), the most a line-following driver may go there."""
+    n = tracks.num_points
+    ds = tracks.length[state.track_id] / n
+    j = jnp.round((state.s + lookahead) / ds).astype(jnp.int32) % n
+    return tracks.line_v[state.track_id][j]
 
 
 def safe_offset(state, tracks, offset):
@@ -486,8 +498,11 @@ class PPO:
             offset = opp.offset
             if cfg.opp_offset > 0:
                 offset = jax.vmap(safe_offset, (0, None, 0))(st, dp.tracks, offset)
+            # the drawn speed, capped by the raceline's profile (no skid off in tight corners)
+            speed = jnp.minimum(opp.speed[:, None], jax.vmap(profile_speed, (0, None, None))(
+                st, dp.tracks, cfg.opp_lookahead))
             pp = jax.vmap(drivers.pure_pursuit, (0, None, None, 0, 0))(
-                st, dp, cfg.opp_lookahead, opp.speed, offset)
+                st, dp, cfg.opp_lookahead, speed, offset)
             if cfg.opp_ftg_prob > 0:
                 v = opp.speed[:, None]
                 ftg = drivers.follow_the_gap(obs[: self.n_pp], dp, speed_max=v,
