@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxrace.cli._errors import add_debug_flag, cli_main
+
 
 def random_inputs(track: str, seed: int, hidden, head_scale: float, activation: str,
                   action_dist: str, demo_speed: float | None = None) -> dict:
@@ -101,6 +103,7 @@ def verify(path: Path, inputs: dict, n: int = 1000) -> float:
     return float(np.abs(pol.act_normalized(obs) - np.asarray(ref(obs))).max())
 
 
+@cli_main
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("checkpoint", nargs="?", help="checkpoint directory (jaxrace.checkpoint)")
@@ -118,6 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--head-scale", type=float, default=1.0)
     ap.add_argument("--demo-speed", type=float, default=None,
                     help="with --random-init: pure-pursuit units at this speed (m/s)")
+    add_debug_flag(ap)
     args = ap.parse_args(argv)
     if args.out is None and args.bundle is None:
         ap.error("give --out FILE and/or --bundle DIR")
