@@ -492,7 +492,8 @@ def test_rl_blind_spell_follows_the_raceline():
 def test_rl_jax_step_matches_numpy_and_vmaps():
     jax = pytest.importorskip("jax")
     jnp = jax.numpy
-    s = _settings(motion_model="rl", q_acc=1e-3, q_omega=0.03, v0_sigma=2.0)
+    s = _settings(motion_model="rl", q_acc=1e-3, q_omega=0.03, v0_sigma=2.0, route_reach=0.75,
+                  vague_restart=True)
     rng = np.random.default_rng(5)
     route, _ = _stadium_route()
     evs = []
@@ -527,3 +528,17 @@ def test_rl_jax_step_matches_numpy_and_vmaps():
             stj, xj, _, _ = step(stj, bc(e.t), bc(e.sensor), bc(Z), bc(v), bc(e.mask))
             assert np.abs(np.asarray(xj) - xr[None]).max() < 1e-9
             assert np.abs(np.asarray(prd(stj, bc(e.t + 0.7))) - pr[None]).max() < 1e-9
+
+
+def test_route_projection_keeps_the_leg_driven_along():
+    """Two legs 0.6 m apart (a narrow stadium): a car nearer the upper leg but driving along
+    the lower one (+x) is placed on the lower one."""
+    L = 2 * 8.0 + 2 * math.pi * 0.3
+    route = ukf.make_route(_stadium(np.arange(400) * L / 400, radius=0.3), L)
+    p = np.array([4.0, 0.35])
+    s_near = ukf.route_project(route, p)
+    assert s_near == pytest.approx(8.0 + math.pi * 0.3 + 4.0, abs=0.05)  # upper leg
+    assert ukf.route_project(route, p, v=np.array([2.0, 0.0])) == pytest.approx(4.0, abs=0.05)
+    # the prediction then moves it along +x, beside the lower leg
+    out = ukf.rl_transition(np.array([[4.0, 0.35, 2.0, 0.0, 0.0]]), 0.5, route, 1.0)[0]
+    assert np.allclose(out[:4], [5.0, 0.35, 2.0, 0.0], atol=1e-6)

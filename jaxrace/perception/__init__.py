@@ -1,6 +1,7 @@
 """Opponent pose estimation, split by who runs it.
 
-* ``events`` (the tracker's input), ``ukf`` (the tracker over numpy / jax.numpy),
+* ``events`` (the tracker's input), ``ukf`` (the tracker over numpy / jax.numpy, with
+  the raceline-following prediction on a ``Route``),
   ``lidar_detect`` (L-shape detector), ``camera`` (simulated camera detector), ``settings``
   (real-car and simulation settings) and ``estimator`` (the closed-loop OpponentEstimator):
   numpy only, run on the car and in the evaluation.
@@ -28,9 +29,11 @@ from .ukf import (
     LIDAR,
     NX,
     NZ,
+    Route,
     StepInfo,
     TrackState,
     init_state,
+    make_route,
     state_dim,
     tracker_predict,
     tracker_step,
@@ -52,6 +55,7 @@ __all__ = [
     "Event",
     "OpponentEstimator",
     "PoseSettings",
+    "Route",
     "SimSensors",
     "StepInfo",
     "TrackState",
@@ -61,6 +65,7 @@ __all__ = [
     "init_state",
     "lidar_event",
     "log_events",
+    "make_route",
     "read_log",
     "run_events",
     "simulate_detection",

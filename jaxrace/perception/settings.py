@@ -75,6 +75,7 @@ class PoseSettings:
     #                           | "rl" raceline following (needs a route, else "ct")
     route_tau: float = 1.0   # "rl": lateral-velocity time constant across the line [s]
     route_offset_tau: float = math.inf  # "rl": the lateral offset returns to the line [s]
+    route_reach: float = 0.75  # "rl": states this far off the line [m] half follow "ct"
     q_omega: float = 0.5     # "ct": turn-rate random walk [rad^2/s^3]
     omega0_sigma: float = 0.5  # "ct": initial turn-rate std [rad/s]
     omega_max: float = 3.2   # "ct": turn-rate bound [rad/s] (the env's yaw-rate scale)
@@ -106,6 +107,7 @@ class PoseSettings:
     max_rejections: int = 5                # consecutive rejected detections => lost
     camera_max_rejections: int = 3         # consecutive rejected camera detections => lost
     reinit_pos_std: float = 0.5            # a camera frame restarts a track this vague [m]
+    vague_restart: bool = False            # ... even when it fails the gate
     lost_timeout: float = 6.0              # no accepted update for this long => lost [s]
 
     def __post_init__(self):
@@ -120,7 +122,7 @@ class PoseSettings:
                 raise ValueError(f"PoseSettings.{name} must be a finite number >= 0, got {v!r}")
         for name in ("p0_sigma", "v0_sigma", "bias0_sigma", "omega0_sigma", "omega_max",
                      "reinit_pos_std", "alpha", "route_tau",
-                     "route_offset_tau"):
+                     "route_offset_tau", "route_reach"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PoseSettings.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("lidar_mount", "camera_mount"):
@@ -159,11 +161,12 @@ REAL_CAR = PoseSettings()
 # else the coordinated turn) in the odometry-compensated frame (ego_motion "world"); q_acc /
 # q_omega chosen on a grid for "ct" (docs/decisions.md).
 # No bias states (the simulation has no drifting biases); v0_sigma: the opponent's speed differs
-# from the ego's by up to ~1 m/s; only the camera, which identifies the car, starts a track.
+# from the ego's by up to ~1 m/s; only the camera, which identifies the car, starts a track,
+# and restarts one grown vague (a lagging start-up track the gate keeps rejecting).
 SIM_SETTINGS = REAL_CAR.replace(
     motion_model="rl", q_acc=0.001, q_omega=0.03,
     q_pos=1e-4, v0_sigma=0.7, bias_states=False, lidar_can_init=False,
-    lost_timeout=4.0,
+    lost_timeout=4.0, vague_restart=True,
     lidar_mount=(0.071444, 0.0042220, -0.0013569), lidar_sigma=0.040547,
     camera_mount=(0.15, 0.0, 0.0), bearing_sigma=0.012835, depth_offset=0.29066,
     depth_sigma0=0.039348, depth_sigma_r2=0.0040300, yolo_bias=0.0095658,

@@ -401,13 +401,19 @@ def route_heading(route: Route, s, xp=np):
     return route.psi[i0] + f * (nxt - route.psi[i0]) + lap * route.turn
 
 
-def route_project(route: Route, p, xp=np):
+def route_project(route: Route, p, xp=np, v=None, wrong_way: float = 4.0):
     """Arc length ``s`` (...) [m] of the point of ``route`` nearest to ``p`` (..., 2) (the
-    nearest point's two segments, same frame as the route)."""
+    nearest point's two segments, same frame as the route). With a velocity ``v`` (..., 2),
+    points whose tangent runs against it count ``wrong_way`` [m^2] farther (squared
+    distance): where two legs of the line pass close (a hairpin), a car is on the leg it
+    drives along."""
     M = route.xy.shape[0]
     ds = route.length / M
     diff = p[..., None, :] - route.xy
-    i = xp.argmin(xp.sum(diff * diff, axis=-1), axis=-1)
+    cost = xp.sum(diff * diff, axis=-1)
+    if v is not None:
+        cost = cost + wrong_way * (xp.sum(v[..., None, :] * route.tangent, axis=-1) < 0)
+    i = xp.argmin(cost, axis=-1)
 
     def on_segment(j):
         a, b = route.xy[j % M], route.xy[(j + 1) % M]
@@ -421,7 +427,8 @@ def route_project(route: Route, p, xp=np):
     return xp.mod(xp.where(e1 <= e0, s1, s0), route.length)
 
 
-def rl_transition(sig, dt, route: Route, tau: float, xp=np, offset_tau: float = math.inf):
+def rl_transition(sig, dt, route: Route, tau: float, xp=np, offset_tau: float = math.inf,
+                  reach: float = math.inf):
     """Raceline-following motion of (..., 5+) states ``[px, py, vx, vy, omega, ...]`` over
     ``dt`` [s] along ``route`` (same frame as the states). Each state is put in track
     coordinates at its nearest route point: arc length ``s``, offsets along / across the line
@@ -430,9 +437,12 @@ def rl_transition(sig, dt, route: Route, tau: float, xp=np, offset_tau: float = 
     accordingly, and ``d`` itself returns to the line with time constant ``offset_tau`` [s]
     (inf: kept; the car covers ``u dt`` along its own offset line, :func:`route_heading`); position and velocity are rebuilt in the line's frame at the new ``s`` (they
     turn with the line) and ``omega = u kappa(s)`` (kept when ``dt == 0``). Exact for a car
-    at constant speed on the line or on a parallel one; later components (biases) unchanged."""
+    at constant speed on the line or on a parallel one. States far from the line (a vague
+    track's sigma points) are not held to it: the result is blended with :func:`ct_transition`
+    by the weight ``1 / (1 + (d / reach)^4)`` (``reach`` [m]; inf: the line everywhere).
+    Later components (biases) unchanged."""
     p, v = sig[..., :2], sig[..., 2:4]
-    s = route_project(route, p, xp)
+    s = route_project(route, p, xp, v)
     c0, t0, _ = route_at(route, s, xp)
     n0 = _perp(t0, xp)
     r = p - c0
@@ -454,14 +464,18 @@ def rl_transition(sig, dt, route: Route, tau: float, xp=np, offset_tau: float = 
     p1 = c1 + e[..., None] * t1 + d1[..., None] * n1
     v1 = u[..., None] * t1 + w1[..., None] * n1
     om = xp.where(dt > 0, u * k1 / xp.maximum(1.0 - k1 * d1, 0.5), sig[..., OMEGA])
-    return xp.concatenate([p1, v1, om[..., None], sig[..., OMEGA + 1:]], axis=-1)
+    out = xp.concatenate([p1, v1, om[..., None], sig[..., OMEGA + 1:]], axis=-1)
+    if reach == math.inf:
+        return out
+    wgt = (1.0 / (1.0 + (d / reach) ** 4))[..., None]
+    return wgt * out + (1.0 - wgt) * ct_transition(sig, dt, xp)
 
 
 def transition(sig, dt, s, xp=np, route: Route | None = None):
     """Motion model of settings ``s`` (``s.motion_model``) applied to (..., n) states; "rl"
     needs ``route`` (in the states' frame) and is "ct" without one."""
     if s.motion_model == "rl" and route is not None:
-        return rl_transition(sig, dt, route, s.route_tau, xp, s.route_offset_tau)
+        return rl_transition(sig, dt, route, s.route_tau, xp, s.route_offset_tau, s.route_reach)
     if s.motion_model in ("ct", "rl"):
         return ct_transition(sig, dt, xp)
     return cv_transition(sig, dt, s.v_damping, xp)
@@ -713,7 +727,7 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     even while LiDAR clusters still fit it. LiDAR may re-initialise only if
     ``s.lidar_can_init`` (a LiDAR cluster may be a wall or another object). A camera frame also
     re-initialises a track whose prior position std exceeds ``s.reinit_pos_std`` if it passes
-    the gate. With the "ct"
+    the gate (or in any case with ``s.vague_restart``). With the "ct"
     model the turn rate is kept within ``+-s.omega_max``.
 
     Returns ``(new_state, x, P, StepInfo)`` with ``(x, P)`` the estimate at ``t``.
@@ -748,7 +762,8 @@ def tracker_step(state: TrackState, t, sensor, Z, valid, mask, s, ego=None, xp=n
     # one frame then says more than the prior, and the sigma-point update of a bearing across a
     # wide position spread is poor (it let such tracks wander off)
     vague = ~is_lidar & (xp.maximum(Ppr[0, 0], Ppr[1, 1]) > s.reinit_pos_std ** 2)
-    reinit = valid[k] & can_init & ((~state.initialized) | (lost & ~ok) | (vague & ok))
+    reinit = valid[k] & can_init & ((~state.initialized) | (lost & ~ok)
+                                    | (vague & (ok | s.vague_restart)))
     accept = ok & state.initialized & ~reinit
     # re-initialisation resets the kinematic part; bias states (sensor properties) are kept
     n, nk = xpr.shape[-1], kin_dim(s)
