@@ -190,31 +190,42 @@ def test_track_features_and_shared_folder(ring_yaml, tmp_path):
     assert E.shared_track_yamls(tmp_path / "absent") == ([], tmp_path / "absent")
 
 
-def test_script_bands_trained_and_held_out(ring_yaml, tmp_path, capsys):
+def test_script_bands_trained_and_held_out(ring_yaml, tmp_path, capsys, monkeypatch):
     """jaxrace-evaluate over two tracks (the run's own ring and a narrow ring from a shared
     folder): rows say trained / held-out and their band; the report and the JSON have the band
-    summaries; an absent shared folder is skipped with a note."""
+    summaries; an absent shared folder is skipped with a note. The episodes themselves are
+    stubbed (one fixed row per track; the evaluator is tested above)."""
     from conftest import make_ring_track
     from test_policy import _save
 
     from jaxrace.cli import evaluate
 
+    def fake_track(ts, td, *a, **kw):
+        ok = 1.0 if td.name == "ring_map" else 0.25
+        row = dict(episodes=1, overtake_success=ok, collision_rate=1.0 - ok, max_time_s=0.5)
+        return (row, None) if kw.get("return_record") else row
+
+    monkeypatch.setattr(E, "evaluate_track", fake_track)
+
     shared = tmp_path / "shared"
     make_ring_track(shared / "thin", radius=5.0, width=1.0, name="thin")
-    cfg = Config.preset("test").replace(track=(str(ring_yaml),), max_time=1.0)
+    cfg = Config.preset("test").replace(track=(str(ring_yaml),), max_time=0.5)
     _save(tmp_path / "run" / "checkpoint", cfg)
     out = tmp_path / "ev"
-    args = [str(tmp_path / "run"), "--episodes", "2", "--solo-episodes", "0", "--no-pictures",
+    args = [str(tmp_path / "run"), "--episodes", "1", "--solo-episodes", "0", "--no-pictures",
             "--out", str(out), "--track", str(ring_yaml)]
     assert evaluate.main(args + ["--shared-tracks", str(shared)]) == 0
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rows = {r["track"]: r for r in last["per_track"]}
     assert rows["ring_map"]["trained"] is True and rows["ring_map"]["width_band"] == "> 2 m"
     assert rows["thin_map"]["trained"] is False and rows["thin_map"]["width_band"] == "< 1.2 m"
-    assert [(b["band"], b["trained"]) for b in last["width_bands"]] == [
-        ("< 1.2 m", False), ("> 2 m", True)]
+    assert [(b["band"], b["trained"], b["overtake_success"]) for b in last["width_bands"]] == [
+        ("< 1.2 m", False, 0.25), ("> 2 m", True, 1.0)]
     md = (out / "report.md").read_text()
     assert "Summary by width band" in md and "held-out" in md and "Summary by length band" in md
-    assert evaluate.main(args + ["--shared-tracks", str(tmp_path / "nowhere")]) == 0
+    # an absent shared folder: skipped with a note, the other tracks stay
+    specs = evaluate.track_specs(evaluate.parse_args(
+        ["none", "--track", "default", "--shared-tracks", str(tmp_path / "nowhere")]), None)
+    assert specs == [("default", "given")]
     err = capsys.readouterr().err
     assert "--shared-tracks" in err and "skipped" in err

@@ -121,7 +121,8 @@ def test_safe_offset_pulls_the_line_off_the_walls():
 
     ts, _ = load_trackset(["default"])
     env = RaceEnv(EnvConfig(num_agents=2))
-    st = env.reset_state(jax.random.PRNGKey(0), env.default_params(ts))
+    st = jax.jit(env.reset_state)(jax.random.PRNGKey(0), env.default_params(ts))
+    safe_offset = jax.jit(safe_offset)
     assert np.all(np.asarray(safe_offset(st, ts, jnp.float32(0.0))) == 0.0)
     left = np.asarray(safe_offset(st, ts, jnp.float32(0.1)))
     right = np.asarray(safe_offset(st, ts, jnp.float32(-0.1)))
