@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxrace import __version__
+from jaxrace._version import __version__
 from jaxrace.car.policy import FORMAT_NAME, FORMAT_VERSION, Policy
 from jaxrace.observation import layout as OL
 
