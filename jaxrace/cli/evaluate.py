@@ -3,7 +3,7 @@
     jaxrace-evaluate RUN|CHECKPOINT|none [--episodes 200] [--opponent pure_pursuit:1.5 ...]
         [--track NAME|PATH ...] [--solo-episodes 32] [--max-time S] [--stochastic]
         [--opponent-state true|estimated] [--estimated-episodes 20] [--baselines]
-        [--start-gap 2 8] [--seed 0] [--out DIR] [--no-pictures] [--debug]
+        [--start-gap 2 8] [--seed 0] [--out DIR] [--no-pictures] [--no-progress] [--debug]
         [--pool N [--heldout]] [--train-pool N] [--pool-families F ...] [--shipped]
         [--shared-tracks [DIR]]
 
@@ -111,6 +111,7 @@ def parse_args(argv=None):
     ap.add_argument("--shipped", action="store_true", help="add every shipped track")
     ap.add_argument("--shared-tracks", nargs="?", const="", default=None, metavar="DIR",
                     help="add the real maps in DIR (default ../shared/tracks)")
+    ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     add_debug_flag(ap)
     args = ap.parse_args(argv)
     if args.episodes < 1:
@@ -252,6 +253,10 @@ def main(argv=None) -> int:
     rows, est_rows, pictures, cache = [], [], [], {}
     pp = policy.pparams if policy is not None else None
     cfg = policy.config if policy is not None else None
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(loaded) * len(args.opp_specs) * len(drivers), desc="evaluate",
+               unit="run", file=sys.stderr, disable=args.no_progress, dynamic_ncols=True)
     for spec_t, ts, data in loaded:
         td = data[0]
         for spec, opp in zip(args.opp_specs, args.opponents):
@@ -267,8 +272,9 @@ def main(argv=None) -> int:
                 rows.append(dict(track=td.name, opponent=spec, label=drv.label,
                                  **info[spec_t], **row,
                                  eval_s=round(time.perf_counter() - t0, 2)))
-                print(f"[{td.name} vs {spec}] {drv.label}: {args.episodes} episodes in "
-                      f"{time.perf_counter() - t0:.1f} s (compile included)", file=sys.stderr)
+                bar.update(1)
+                bar.write(f"[{td.name} vs {spec}] {drv.label}: {args.episodes} episodes in "
+                          f"{time.perf_counter() - t0:.1f} s (compile included)", file=sys.stderr)
             here = [r for r in rows if r["track"] == td.name and r["opponent"] == spec]
             print(f"\n== track {td.name}, opponent {spec} ==")
             print(fmt_table(here))
@@ -314,6 +320,7 @@ def main(argv=None) -> int:
             if len(here) > 1:
                 pics["bars"] = plots.plot_metric_bars(here, out / f"rates_{tag}.png").name
             pictures.append(pics)
+    bar.close()
     if ck is not None and not args.no_pictures:
         run_dir = ck.parent if ck.name == "checkpoint" else ck
         if (run_dir / "metrics.csv").is_file():
