@@ -73,8 +73,9 @@ __all__ = [
 # Scale from the filter's position std to the reported one, so that 95 % of the outputs flagged
 # trustworthy lie within 2 reported std per axis: study.calibrate_trust on calibration runs,
 # the larger of the tracks' scales (`scripts/estimate_pose.py --calibrate-trust --episodes 40
-# --seed 1000 --track default,<shared>/tracks/Spielberg/Spielberg_map.yaml`: 1.17 and 0.973).
-TRUST_STD_SCALE = 1.17
+# --seed 1000 --track default,<shared>/tracks/Spielberg/Spielberg_map.yaml`, with the
+# track-aware "rl" prediction of SIM_SETTINGS: 1.207 and 1.078).
+TRUST_STD_SCALE = 1.207
 
 
 # --------------------------------------------------------------------------- geometry
