@@ -3,12 +3,15 @@ Weights & Biases in offline mode (each skipped with a message when its package i
 
 from __future__ import annotations
 
+import json
+import os
 import struct
+import subprocess
+import sys
 
 import pytest
 
 from jaxrace.train import runs
-from jaxrace.train.config import Config
 from jaxrace.train.logging import LoggingError, MetricsLogger, parse_backends
 
 ROWS = [{"update": u, "agent_steps": 100 * u, "wall_s": 0.5 * u, "return": 1.0 * u,
@@ -62,14 +65,21 @@ def test_csv_and_tensorboard(tmp_path):
                            if t == "train/return"]
 
 
-def test_wandb_offline(tmp_path, monkeypatch):
+def test_wandb_offline(tmp_path):
+    """W&B offline, in a subprocess of its own: the wandb service must not share the stdio of a
+    pytest-xdist worker (it hung there), and a stuck service fails the test, not the suite."""
     pytest.importorskip("wandb", reason="wandb not installed (extra jaxrace[wandb])")
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
-    log = MetricsLogger(tmp_path, parse_backends("wandb"), config=Config.preset("test"))
-    log.write(ROWS)
-    log.close()
+    code = (
+        "import json, sys\n"
+        "from jaxrace.train.config import Config\n"
+        "from jaxrace.train.logging import MetricsLogger, parse_backends\n"
+        "log = MetricsLogger(sys.argv[2], parse_backends('wandb'), config=Config.preset('test'))\n"
+        "log.write(json.loads(sys.argv[1]))\n"
+        "log.close()\n")
+    env = dict(os.environ, WANDB_MODE="offline", WANDB_SILENT="true", WANDB_DIR=str(tmp_path))
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(ROWS), str(tmp_path)], env=env,
+                       stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
     run_id = (tmp_path / "wandb_id").read_text().strip()
     files = list((tmp_path / "wandb").glob(f"offline-run-*-{run_id}/run-{run_id}.wandb"))
     assert files and files[0].stat().st_size > 0

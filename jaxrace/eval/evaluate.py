@@ -352,7 +352,8 @@ def run_closed_loop(env: RaceEnv, envp: EnvParams, opp: Driver | None, policy: C
     lines = np.asarray(ts.line_xy)
     lengths = np.asarray(ts.length)
     builders = [ObservationBuilder(lines[tid[i]], float(lengths[tid[i]])) for i in range(n)]
-    ests = [OpponentEstimator(seed=seed + i) for i in range(n)]
+    ests = [OpponentEstimator(seed=seed + i, route=(lines[tid[i]], float(lengths[tid[i]])))
+            for i in range(n)]
     for e in ests:
         e.reset()
     obs0 = np.asarray(st.last_obs[:, 0]).copy()  # the start: no scan yet, both arms the env's
