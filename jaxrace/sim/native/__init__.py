@@ -16,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -40,6 +41,16 @@ def _cache_dir() -> Path:
     return Path(root) / "native"
 
 
+def _cpu_id() -> bytes:
+    """This CPU's model and feature flags (Linux), else the machine and processor names."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+        return "\n".join(sorted({ln for ln in info if ln.startswith(("model name", "flags"))}))\
+            .encode()
+    except OSError:
+        return (platform.machine() + platform.processor()).encode()
+
+
 def _build() -> Path:
     cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which(
         "clang++")
@@ -48,16 +59,18 @@ def _build() -> Path:
     inc = jax.ffi.include_dir()
     import jaxlib
 
-    src = _SRC.read_bytes()
-    key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode() + sys.platform.encode())
+    flags = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-pthread", "-w", f"-I{inc}"]
+    # -march=native: the build is for this CPU, so the key names it (a shared home on
+    # another machine builds its own)
+    key = hashlib.sha256(_SRC.read_bytes() + jaxlib.__version__.encode() + cxx.encode()
+                         + sys.platform.encode() + " ".join(flags).encode() + _cpu_id())
     out = _cache_dir() / f"march-{key.hexdigest()[:16]}.so"
     if out.is_file():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
         tmp_so = Path(tmp) / "march.so"
-        cmd = [cxx, "-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-w", f"-I{inc}",
-               str(_SRC), "-o", str(tmp_so)]
+        cmd = [cxx, *flags, str(_SRC), "-o", str(tmp_so)]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         if r.returncode != 0:
             raise RuntimeError(f"compiling {_SRC.name} failed: {r.stderr.strip()[-500:]}")

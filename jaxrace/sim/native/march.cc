@@ -28,9 +28,16 @@ struct Map {
   float ox, oy, c, s, inv_res;
 };
 
+// floor for the cell index without a libm call (the baseline x86-64 target has no SSE4.1
+// round instruction): truncate, then step down for negative non-integers
+inline int64_t FloorToInt(float x) {
+  int64_t i = static_cast<int64_t>(x);
+  return i - static_cast<int64_t>(static_cast<float>(i) > x);
+}
+
 inline float Lookup(const Map& m, float pc, float pr, float dc, float dr, float t) {
-  int64_t col = static_cast<int64_t>(std::floor(pc + t * dc));
-  int64_t row = static_cast<int64_t>(std::floor(pr + t * dr));
+  int64_t col = FloorToInt(pc + t * dc);
+  int64_t row = FloorToInt(pr + t * dr);
   col = std::min<int64_t>(std::max<int64_t>(col, 0), m.w - 1);
   row = std::min<int64_t>(std::max<int64_t>(row, 0), m.h - 1);
   return m.sdf[row * m.w + col];
