@@ -11,10 +11,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 # A private persistent compilation cache per test session: cheap recompiles in the test's own
 # subprocesses, and no sharing of a cache directory with other processes running at the same time.
-if "JAXRACE_JIT_CACHE" not in os.environ:
+# Under pytest-xdist each worker (and the subprocesses it starts) gets its own cache, so two
+# workers never read each other's half-written or differently laid-out executables.
+if "JAXRACE_JIT_CACHE" not in os.environ or os.environ.get("PYTEST_XDIST_WORKER"):
     import tempfile
 
-    os.environ["JAXRACE_JIT_CACHE"] = tempfile.mkdtemp(prefix="jaxrace-xla-")
+    os.environ["JAXRACE_JIT_CACHE"] = tempfile.mkdtemp(
+        prefix=f"jaxrace-xla-{os.environ.get('PYTEST_XDIST_WORKER', 'main')}-")
 SHARED = Path(os.environ.get("JAXRACE_SHARED", REPO.parent / "shared"))
 
 

@@ -31,7 +31,8 @@ def _free_port() -> int:
 
 
 def _env(**extra):
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    # no persistent compilation cache: executables of other device layouts must not be shared
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXRACE_JIT_CACHE="0")
     env.pop("XLA_FLAGS", None)  # one CPU device per process unless asked
     return {**env, **extra}
 

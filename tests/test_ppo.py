@@ -294,7 +294,7 @@ print(json.dumps({
 
 def test_two_device_sharded_run():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
+               JAX_PLATFORMS="cpu", JAXRACE_JIT_CACHE="0")  # no cache shared across layouts
     p = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True,
                        env=env, cwd=REPO, timeout=600, check=False)
     assert p.returncode == 0, p.stderr[-3000:]

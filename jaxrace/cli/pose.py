@@ -154,7 +154,7 @@ def _episodes(ap, a) -> int:
     track = a.track or study.default_track()
     try:
         summ, kept = study.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
-                                     workers=a.workers, use_route=not a.no_route)
+                                     workers=a.workers, use_route=not a.no_route, progress=True)
     except (ValueError, OSError) as e:
         ap.error(str(e))
     dt = time.time() - t0
@@ -213,7 +213,7 @@ def _calibrate_trust(ap, a, study, t0) -> int:
         for track in tracks:
             res = study.run_study(a.episodes, track, seed=seed, warmup_s=a.warmup,
                                   workers=a.workers, keep=None, est_kw={"std_scale": 1.0},
-                                  use_route=not a.no_route)[1]
+                                  use_route=not a.no_route, progress=True)[1]
             per_track[track] = study.calibrate_trust(res, warmup_s=a.warmup)
     except (ValueError, OSError) as e:
         ap.error(str(e))

@@ -552,11 +552,13 @@ def _process_job(job):
 def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = SimConfig(),
               settings: PoseSettings = SIM_SETTINGS, seed: int = 0, chunk: int = 25,
               keep: int = 1, warmup_s: float = 1.0, workers: int = 1,
-              est_kw: dict | None = None, use_route: bool = True) -> tuple:
+              est_kw: dict | None = None, use_route: bool = True,
+              progress: bool = False) -> tuple:
     """Simulate ``episodes`` runs (JAX, in chunks of ``chunk``), run each through the
     detectors and the filter (numpy; in ``workers`` processes; ``est_kw``: extra
     :class:`OpponentEstimator` options; ``use_route``: give it the track's raceline,
-    :func:`track_route`), and score them (:func:`summarize`). Returns
+    :func:`track_route`), and score them (:func:`summarize`); ``progress`` shows a tqdm bar
+    of the episodes. Returns
     ``(summary, results)``: the first ``keep`` :class:`EpisodeResult` (all with ``keep=None``).
     Results do not depend on ``workers``."""
     if episodes < 1 or chunk < 1 or workers < 1:
@@ -570,6 +572,10 @@ def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = Si
         import multiprocessing as mp
 
         pool = mp.get_context("spawn").Pool(workers)
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, desc="episodes", unit="ep", disable=not progress,
+               dynamic_ncols=True)
     try:
         for first in range(0, episodes, chunk):
             n = min(chunk, episodes - first)
@@ -577,7 +583,9 @@ def run_study(episodes: int = 100, track: str | None = None, cfg: SimConfig = Si
             jobs = [(ep, cfg, settings, (seed * 1_000_003 + first + i) % (2 ** 31), est_kw)
                     for i, ep in enumerate(eps)]
             results.extend(pool.map(_process_job, jobs) if pool else map(_process_job, jobs))
+            bar.update(n)
     finally:
+        bar.close()
         if pool is not None:
             pool.close()
             pool.join()
