@@ -21,6 +21,21 @@ if "JAXRACE_JIT_CACHE" not in os.environ or os.environ.get("PYTEST_XDIST_WORKER"
 SHARED = Path(os.environ.get("JAXRACE_SHARED", REPO.parent / "shared"))
 
 
+def run_on_two_devices(code: str, timeout: int = 600) -> dict:
+    """Run python `code` in a subprocess with 2 forced CPU devices (no persistent compilation
+    cache shared across device layouts); returns the JSON of its last stdout line."""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu", JAXRACE_JIT_CACHE="0")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       cwd=REPO, timeout=timeout, check=False)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 def shared_path(*parts: str) -> Path:
     """Path inside ../shared, or skip the test when that folder (or file) is absent."""
     p = SHARED.joinpath(*parts)

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import run_on_two_devices
 
 from jaxrace.observation import layout as OL
 from jaxrace.train import checkpoint as ckpt
@@ -293,12 +294,7 @@ print(json.dumps({
 
 
 def test_two_device_sharded_run():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", JAXRACE_JIT_CACHE="0")  # no cache shared across layouts
-    p = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True,
-                       env=env, cwd=REPO, timeout=600, check=False)
-    assert p.returncode == 0, p.stderr[-3000:]
-    r = json.loads(p.stdout.strip().splitlines()[-1])
+    r = run_on_two_devices(_SHARDED)
     assert r["devices"] == 2 and r["env_shards"] == 2 and r["env_shard_rows"] == [4, 4]
     assert r["params_replicated"] and r["finite"] and r["update"] == 2 and r["pool_count"] == 3
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_on_two_devices
 
 from jaxrace.train import checkpoint as ckpt
 from jaxrace.train import runs
@@ -160,12 +161,7 @@ print(json.dumps({"devices": len(jax.devices()), "placed": two.devices_used,
 
 
 def test_sweep_split_over_two_devices():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", JAXRACE_JIT_CACHE="0")  # no cache shared across layouts
-    p = subprocess.run([sys.executable, "-c", _TWO_DEVICES], capture_output=True, text=True,
-                       env=env, cwd=REPO, timeout=600, check=False)
-    assert p.returncode == 0, p.stderr[-3000:]
-    r = json.loads(p.stdout.strip().splitlines()[-1])
+    r = run_on_two_devices(_TWO_DEVICES)
     assert r["devices"] == 2 and r["placed"] == 2 and r["shape"] == [3, 1, 2] and r["finite"]
     # each run kept its own setting on its device (the annealed lr scales with the setting's)
     lr = np.asarray(r["lr"])
