@@ -25,6 +25,11 @@ __all__ = ["SCRIPTED_KINDS", "ScriptedDriver", "follow_the_gap", "parse_driver",
 SCRIPTED_KINDS = ("pure_pursuit", "follow_the_gap")
 
 
+# outward shift of the pursued point, in units of pure pursuit's corner cut (lookahead^2 kappa / 8):
+# 0 solo crashes in 1024 pool episodes for 1.5-2.0, 0.4% at 2.5, 16.8% at 0 (docs/decisions.md)
+CUT_GAIN = 1.75
+
+
 def speed_to_action(speed, params: EnvParams):
     """Target speed (m/s) -> the normalised speed action in [-1, 1]."""
     span = params.speed_max - params.speed_min
@@ -46,19 +51,21 @@ def pure_pursuit_steer(pose, target_xy, wheelbase):
 
 
 def pure_pursuit(state: EnvState, params: EnvParams, lookahead=0.6, speed=1.5,
-                 offset=0.0):
+                 offset=0.0, cut_gain=CUT_GAIN):
     """Pure pursuit of the raceline for every car of one env: actions (A, 2) in [-1, 1].
 
-    lookahead: m along the raceline ahead of each car's projection (state.s). Pure pursuit cuts
-        corners by about lookahead^2 * curvature / 8 and the min-curvature racelines pass apexes
-        with ~5 cm clearance: 0.6 m drives every shipped track and Spielberg crash-free at
-        1-3 m/s, 1.0 m hits the default track's tightest apex at 1.5 m/s.
+    lookahead: m along the raceline ahead of each car's projection (state.s).
     speed: m/s target (scalar or (A,)). offset: m lateral shift of the followed line (left +).
+    cut_gain: pure pursuit cuts corners by about lookahead^2 * curvature / 8, and the
+        min-curvature racelines pass apexes with ~5 cm to spare, so the target is moved outward
+        by cut_gain times that cut (curvature: the line's mean over the lookahead); 0 is plain
+        pure pursuit (docs/decisions.md: solo crashes on lab loops 68% -> 0%).
     Needs only state.cars.pose, state.s, state.track_id, state.vehicle and params.tracks.
     """
     ts = params.tracks
     line = ts.line_xy[state.track_id]
     length = ts.length[state.track_id]
+    kappa = ts.line_kappa[state.track_id]
     pose = state.cars.pose  # (A, 3)
     s_t = state.s + lookahead
     target = line_points_at(jnp, line, length, s_t)
@@ -66,7 +73,11 @@ def pure_pursuit(state: EnvState, params: EnvParams, lookahead=0.6, speed=1.5,
     tangent = ahead - target
     tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=-1, keepdims=True), 1e-6)
     normal = jnp.stack([-tangent[..., 1], tangent[..., 0]], -1)
-    target = target + jnp.asarray(offset)[..., None] * normal
+    n = kappa.shape[0]
+    s_mid = state.s[..., None] + jnp.asarray(lookahead) * jnp.linspace(0.0, 1.0, 5)
+    idx = jnp.floor((s_mid % length) / (length / n)).astype(jnp.int32) % n
+    cut = cut_gain * jnp.asarray(lookahead) ** 2 * kappa[idx].mean(-1) / 8.0
+    target = target + (jnp.asarray(offset) - cut)[..., None] * normal
     wheelbase = state.vehicle.lf + state.vehicle.lr  # (A,)
     steer = pure_pursuit_steer(pose, target, wheelbase)
     steer_a = jnp.clip(steer / params.steer_max, -1.0, 1.0)
