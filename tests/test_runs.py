@@ -223,3 +223,25 @@ def test_keep_last_and_best(tmp_path):
     # lower is better (e.g. collisions): the smallest score wins
     ckpt.keep_checkpoints(ck, score=0.05, metric="collisions", higher_is_better=False)
     assert ckpt.load_meta(tmp_path / "checkpoints" / "best")["update"] == 5
+
+
+def test_periodic_eval_keeps_the_best_by_an_evaluator_metric(tmp_path, capsys):
+    """--eval-every 1: one eval row per chunk in eval.csv (the one evaluator's metrics), and
+    checkpoints/best is the chunk whose evaluation had the lowest collision_rate (ties: the
+    first); an evaluator metric without --eval-every is refused before any compile."""
+    run = tmp_path / "ev"
+    assert train_cli.main(["--preset", "test", "--out", str(run), "--no-progress",
+                           "--keep-best", "collision_rate"]) == 2
+    assert "--eval-every" in capsys.readouterr().err
+    r = _last_json(_train("--preset", "test", "--out", run, "--no-plot", "--set",
+                          "num_updates=4", "chunk_updates=2", "max_time=2.0", "--eval", "4",
+                          "--eval-every", "1", "--keep-best", "collision_rate"))
+    assert r["updates"] == 4
+    rows = runs.read_rows(run / "eval.csv")
+    assert [int(x["update"]) for x in rows] == [2, 4]
+    rates = [float(x["collision_rate"]) for x in rows]
+    assert all(0.0 <= v <= 1.0 for v in rates) and "overtake_success" in rows[0]
+    best = ckpt.load_meta(run / "checkpoints" / "best")
+    assert best["best_metric"] == "collision_rate"
+    assert best["best_score"] == min(rates)
+    assert best["update"] == [2, 4][rates.index(min(rates))]

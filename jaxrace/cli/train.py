@@ -3,7 +3,8 @@
     jaxrace-train --preset quick|cpu|gpu|test [--track NAME|PATH ...] [--out DIR]
                   [--set key=value ...] [--resume DIR] [--overwrite] [--eval EPISODES] [--fused]
                   [--log csv,tensorboard,wandb] [--config FILE] [--print-config]
-                  [--keep-last N] [--keep-best METRIC] [--distributed ...] [--debug]
+                  [--eval-every CHUNKS] [--keep-last N] [--keep-best METRIC]
+                  [--distributed ...] [--debug]
 
 The host loop calls `train_chunk(state) -> (state, metrics)` for Config.chunk_updates updates at
 a time. By default a chunk runs the rollout and the learning phase of each update as two
@@ -19,7 +20,10 @@ the tqdm bar updated and DIR/checkpoint written (atomically; --keep-last / --kee
 more in DIR/checkpoints/). DIR/curves.png is refreshed every --plot-every chunks, at the end
 and on interrupt. With --eval EPISODES car 0 is evaluated at the end by the one evaluator
 (jaxrace.eval.evaluate.evaluate_params) against a pure-pursuit car (--eval-speed m/s)
-starting 2-8 m ahead. The LAST printed line is one JSON object (agent_steps_per_s, rollout_s,
+starting 2-8 m ahead; with --eval-every CHUNKS also every that many chunks (the same episodes
+each time: rows in DIR/eval.csv and the scalars eval/<metric>), and --keep-best may then name an
+evaluator metric (overtake_success, collision_rate, ...: jaxrace.eval.metrics.RANK_METRICS,
+oriented as there). The LAST printed line is one JSON object (agent_steps_per_s, rollout_s,
 update_s, final_return, checkpoint, planned_updates, ...).
 
 Config.max_minutes > 0 sets a wall-clock budget (from the start, compile included): after the
@@ -57,13 +61,13 @@ import jax
 import numpy as np
 
 from jaxrace.cli._errors import add_debug_flag, cli_main
+from jaxrace.eval.metrics import RANK_METRICS
 from jaxrace.train import checkpoint as ckpt
 from jaxrace.train import runs
 from jaxrace.train.config import Config, ConfigError, enable_compilation_cache, parse_overrides
+from jaxrace.train.sweep import LOWER_IS_BETTER
 
 LIVE_KEYS = ("return", "laps", "overtakes", "collisions")
-LOWER_IS_BETTER = ("collisions", "crash", "car_collisions", "pp_collisions", "lap_time", "loss",
-                   "v_loss", "pg_loss")
 
 
 def log(*a):
@@ -95,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--keep-best", default=None, metavar="METRIC",
                    help="keep DIR/checkpoints/best: the chunk with the best mean of this "
                         "training metric (e.g. pp_ahead, return, collisions: lower is better "
-                        "for collision / crash / lap_time / loss metrics)")
+                        "for collision / crash / lap_time / loss metrics), or with --eval-every "
+                        "the best periodic evaluation by this evaluator metric (e.g. "
+                        "overtake_success)")
     g = ap.add_argument_group("logging")
     g.add_argument("--log", default="csv", metavar="BACKENDS",
                    help="comma-separated: csv (always on), tensorboard (DIR/tb), wandb "
@@ -107,6 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = ap.add_argument_group("evaluation and timing")
     g.add_argument("--eval", type=int, default=0, metavar="EPISODES",
                    help="evaluate vs a pure-pursuit car at the end (0: off)")
+    g.add_argument("--eval-every", type=int, default=0, metavar="CHUNKS",
+                   help="with --eval: also evaluate every this many chunks (DIR/eval.csv)")
     g.add_argument("--eval-time", type=float, default=None, help="s per eval episode")
     g.add_argument("--eval-speed", type=float, default=1.5, help="m/s of the eval opponent")
     g.add_argument("--fused", action="store_true",
@@ -244,6 +252,32 @@ def _chunk_score(m: dict, metric: str) -> float | None:
     return float(v.mean()) if v.size else None
 
 
+def _eval_score(ev: dict, metric: str) -> float | None:
+    v = ev.get(metric)
+    return float(v) if v is not None and math.isfinite(float(v)) else None
+
+
+def _periodic_eval(evaluate, cfg, params, norm, update, agent_steps, t_start, logger, bar):
+    """One evaluation during training: its pooled metrics as an eval row (eval.csv, eval/*)."""
+    t0 = time.perf_counter()
+    ev = evaluate(cfg, params, norm)
+    row = {"update": update, "agent_steps": update * agent_steps,
+           "wall_s": round(time.perf_counter() - t_start, 3),
+           "eval_s": round(time.perf_counter() - t0, 3)}
+    row.update({k: float(ev[k]) for k in sorted(RANK_METRICS) if _eval_score(ev, k) is not None})
+    if logger is not None:
+        logger.write([row], group="eval")
+    msg = (f"eval at update {update}: overtake_success {row.get('overtake_success', math.nan):.3f}"
+           f", collision_rate {row.get('collision_rate', math.nan):.3f}")
+    (bar.write if bar is not None else log)(msg)
+    return ev
+
+
+def _best_by_eval(args) -> bool:
+    """Whether --keep-best ranks by the periodic evaluation (an evaluator metric)."""
+    return bool(args.keep_best) and args.keep_best in RANK_METRICS and args.eval_every > 0
+
+
 def _end_of_run_eval(args):
     """fn(cfg, params, obs_norm) -> the one evaluator's metrics, for --eval EPISODES."""
     from jaxrace.eval.evaluate import evaluate_params
@@ -280,6 +314,13 @@ def main(argv=None) -> int:
         return 0
     if args.keep_last < 0:
         raise ConfigError(f"--keep-last must be >= 0, got {args.keep_last}")
+    if args.eval_every < 0:
+        raise ConfigError(f"--eval-every must be >= 0, got {args.eval_every}")
+    if args.eval_every and args.eval <= 0:
+        raise ConfigError("--eval-every needs --eval EPISODES (the episodes of each evaluation)")
+    if args.keep_best in RANK_METRICS and not args.eval_every:
+        raise ConfigError(f"--keep-best {args.keep_best} is an evaluator metric: it needs "
+                          f"--eval EPISODES --eval-every CHUNKS")
     from jaxrace.train.logging import MetricsLogger, parse_backends
 
     backends = parse_backends(args.log)
@@ -315,11 +356,12 @@ def main(argv=None) -> int:
         else:
             planned = int(meta.get("planned_updates",
                                    round(float(ckpt.host_copy(state.hparams.anneal_updates)))))
-    if args.keep_best:
+    if args.keep_best and not _best_by_eval(args):
         names = jax.eval_shape(lambda s: ppo.train_chunk(s, 1), state)[1]
         if args.keep_best not in names:
-            raise ConfigError(f"--keep-best {args.keep_best!r} is not a training metric; "
-                              f"choose from {sorted(names)}")
+            raise ConfigError(f"--keep-best {args.keep_best!r} is neither a training metric "
+                              f"({', '.join(sorted(names))}) nor, with --eval-every, an "
+                              f"evaluator metric ({', '.join(sorted(RANK_METRICS))})")
     lock = runs.claim(out, resume=into_same, overwrite=args.overwrite) if writer else None
     logger = None
     try:
@@ -327,10 +369,12 @@ def main(argv=None) -> int:
         if writer:
             runs.write_config(out, cfg)
             if resume_dir:
-                src = resume_dir.parent / "metrics.csv"
-                if not into_same and src.is_file():
-                    csv_path.write_text(src.read_text())
-                runs.truncate_rows(csv_path, meta["update"])
+                for name in ("metrics.csv", "eval.csv"):
+                    src, dst = resume_dir.parent / name, out / name
+                    if not into_same and src.is_file():
+                        dst.write_text(src.read_text())
+                    if dst.is_file():
+                        runs.truncate_rows(dst, meta["update"])
             logger = MetricsLogger(out, backends, config=cfg, resume_update=done,
                                    agent_steps_per_update=cfg.agent_steps_per_update)
         return _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir, out,
@@ -469,10 +513,21 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
                     if bar is not None:
                         bar.total = planned
             save()
+            ev = None
+            if evaluate is not None and args.eval_every and chunks_done % args.eval_every == 0:
+                params, norm = ckpt.host_copy((state.params, state.obs_norm))  # every process
+                if writer:
+                    ev = _periodic_eval(evaluate, cfg, params, norm, done, agent_steps,
+                                        t_start, logger, bar)
             if writer and (args.keep_last or args.keep_best):
-                score = _chunk_score(m, args.keep_best) if args.keep_best else None
+                if _best_by_eval(args):
+                    score = None if ev is None else _eval_score(ev, args.keep_best)
+                    higher = RANK_METRICS[args.keep_best] > 0
+                else:
+                    score = _chunk_score(m, args.keep_best) if args.keep_best else None
+                    higher = args.keep_best not in LOWER_IS_BETTER
                 ckpt.keep_checkpoints(ck_path, args.keep_last, score, args.keep_best,
-                                      higher_is_better=args.keep_best not in LOWER_IS_BETTER)
+                                      higher_is_better=higher)
             if args.plot_every and chunks_done % args.plot_every == 0:
                 refresh_plot()
             for key in LIVE_KEYS:

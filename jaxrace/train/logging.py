@@ -8,9 +8,10 @@
 Each row is one update: ``update``, ``agent_steps``, ``wall_s`` and the trainer's metrics
 (jaxrace.train.ppo.PPO's per-update dict). Backends:
 
-- ``csv``: ``metrics.csv`` in the run folder, appended (jaxrace.train.runs.append_rows).
+- ``csv``: ``metrics.csv`` in the run folder, appended (jaxrace.train.runs.append_rows);
+  rows of the periodic evaluation (``write(rows, group="eval")``) go to ``eval.csv``.
 - ``tensorboard``: event files in ``tb/`` (tensorboardX, extra ``jaxrace[tb]``); every metric
-  as the scalar ``train/<name>`` and ``time/wall_s``, at step = agent steps; NaN (no episode
+  as the scalar ``train/<name>`` (``eval/<name>`` for the evaluation) and ``time/wall_s``, at step = agent steps; NaN (no episode
   ended in that update) is skipped. A resumed run purges events past its checkpoint.
 - ``wandb``: a Weights & Biases run in ``wandb/`` (extra ``jaxrace[wandb]``), the same
   ``train/<name>`` keys at step = update, with the Config as the run config; the run id is kept
@@ -79,6 +80,7 @@ class MetricsLogger:
         self.folder = Path(folder)
         self.backends = tuple(backends)
         self.csv_path = self.folder / "metrics.csv"
+        self.eval_csv_path = self.folder / "eval.csv"
         self._tb = None
         self._wandb = None
         if "tensorboard" in self.backends:
@@ -100,19 +102,22 @@ class MetricsLogger:
                 id=run_id, resume="allow", name=self.folder.name,
                 config=config.to_dict() if config is not None else None)
 
-    def write(self, rows: list[dict]) -> None:
+    def write(self, rows: list[dict], group: str = "train") -> None:
+        """Rows of one group: "train" (metrics.csv) or "eval" (eval.csv), scalars `group/name`."""
         if not rows:
             return
+        if group not in ("train", "eval"):
+            raise ValueError(f"group must be 'train' or 'eval', got {group!r}")
         if "csv" in self.backends:
-            append_rows(self.csv_path, rows)
+            append_rows(self.csv_path if group == "train" else self.eval_csv_path, rows)
         for r in rows:
-            scalars = {f"train/{k}": float(v) for k, v in r.items()
+            scalars = {f"{group}/{k}": float(v) for k, v in r.items()
                        if k not in _INDEX_KEYS and _finite(v)}
             if self._tb is not None:
                 step = int(r.get("agent_steps", r["update"]))
                 for k, v in scalars.items():
                     self._tb.add_scalar(k, v, global_step=step)
-                if "wall_s" in r:
+                if "wall_s" in r and group == "train":
                     self._tb.add_scalar("time/wall_s", float(r["wall_s"]), global_step=step)
             if self._wandb is not None:
                 self._wandb.log({**scalars, "agent_steps": int(r.get("agent_steps", 0))},

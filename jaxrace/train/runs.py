@@ -43,8 +43,8 @@ __all__ = [
 
 LOCK_FILE = ".lock"
 # What a run writes (removed by --overwrite; nothing else in the folder is touched).
-RUN_FILES = ("config.json", "checkpoint", "checkpoints", "metrics.csv", "curves.png", "tb",
-             "wandb", "wandb_id", "result.json")
+RUN_FILES = ("config.json", "checkpoint", "checkpoints", "metrics.csv", "eval.csv", "curves.png",
+             "tb", "wandb", "wandb_id", "result.json")
 
 
 class RunError(RuntimeError):
