@@ -26,9 +26,10 @@ evaluator metric (overtake_success, collision_rate, ...: jaxrace.eval.metrics.RA
 oriented as there). The LAST printed line is one JSON object (agent_steps_per_s, rollout_s,
 update_s, final_return, checkpoint, planned_updates, ...).
 
-Config.max_minutes > 0 sets a wall-clock budget (from the start, compile included): after the
-first chunk the script fixes the number of updates that fit and anneals the LR to 0 there (the
-horizon is a traced HyperParams leaf, saved in checkpoints; no recompile). The planned end is
+Config.max_minutes > 0 sets a wall-clock budget (from the start, compile included): after
+chunks 1, 3, 10, 30 and 100 (runs.BUDGET_REFITS) the script fits the number of updates to the
+mean speed so far (never past num_updates) and anneals the LR to 0 there (the horizon is a
+traced HyperParams leaf, saved in checkpoints; no recompile). The planned end is
 saved in the checkpoint (planned_updates), so --resume stops there too.
 
 --resume DIR continues from DIR/checkpoint bit-for-bit as an uninterrupted run with the same
@@ -252,6 +253,12 @@ def _chunk_score(m: dict, metric: str) -> float | None:
     return float(v.mean()) if v.size else None
 
 
+def _reserve_s(args) -> float:
+    """Seconds a budgeted run keeps for its end (the last save and plot; the end-of-run
+    evaluation with --eval)."""
+    return 15.0 + (90.0 if args.eval else 0.0)
+
+
 def _eval_score(ev: dict, metric: str) -> float | None:
     v = ev.get(metric)
     return float(v) if v is not None and math.isfinite(float(v)) else None
@@ -431,7 +438,8 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
     log(f"compiled in {compile_s:.1f} s")
     runs.barrier("compiled")  # all processes meet before the first collective
 
-    stop_at = planned if args.max_updates is None else min(planned, done + args.max_updates)
+    done0 = done
+    stop_at = planned if args.max_updates is None else min(planned, done0 + args.max_updates)
     bar = None
     if not args.no_progress and writer:
         from tqdm import tqdm
@@ -468,6 +476,7 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
 
     budget = cfg.max_minutes * 60.0 if (cfg.max_minutes > 0 and not resume_dir) else 0.0
     prev_handler = signal.signal(signal.SIGINT, on_sigint)
+    t_loop = time.perf_counter()
     try:
         while done < stop_at and not stop["requested"]:
             k = min(cfg.chunk_updates, stop_at - done)
@@ -497,16 +506,18 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
             state = ppo.refresh_tracks(state)  # pool mode: the next track subset
             rows_all += rows
             chunks_done += 1
-            if budget and len(rows_all) == k:  # fix the horizon from the measured speed
-                fit = runs.budget_stop(budget, time.perf_counter() - t_start, dt / k, done,
-                                       planned, 90.0 if args.eval else 15.0)
+            if budget and chunks_done in runs.BUDGET_REFITS:  # the horizon from the speed
+                now = time.perf_counter()  # per update: everything the loop did (evals too)
+                fit = runs.budget_stop(budget, now - t_start, (now - t_loop) / len(rows_all),
+                                       done, cfg.num_updates, _reserve_s(args))
                 if jax.process_count() > 1:  # every process must stop at the same update
                     from jax.experimental import multihost_utils
 
                     fit = int(multihost_utils.broadcast_one_to_all(np.int32(fit)))
-                if fit < planned:
+                if fit != planned:
                     planned = fit
-                    stop_at = min(stop_at, planned)
+                    stop_at = planned if args.max_updates is None else min(
+                        planned, done0 + args.max_updates)
                     state = _set_horizon(state, planned)
                     log(f"\nmax_minutes={cfg.max_minutes}: training ends (LR annealed) at update "
                         f"{planned}")

@@ -270,6 +270,12 @@ def truncate_rows(path, keep_until: int) -> int:
 # ------------------------------------------------------------------------------ time budget
 
 
+# chunks after which a budgeted run (re)fits its end from the mean speed so far: the first
+# chunks can run at half the later speed (early crashes), so a fit on chunk 1 alone can end a
+# 19-minute budget after 11 minutes (docs/decisions.md)
+BUDGET_REFITS = frozenset({1, 3, 10, 30, 100})
+
+
 def budget_stop(budget_s: float, elapsed_s: float, per_update_s: float, done: int,
                 stop_at: int, reserve_s: float) -> int:
     """The update count that fits a wall-clock budget: `done` plus whole updates of
