@@ -245,3 +245,14 @@ def test_periodic_eval_keeps_the_best_by_an_evaluator_metric(tmp_path, capsys):
     assert best["best_metric"] == "collision_rate"
     assert best["best_score"] == min(rates)
     assert best["update"] == [2, 4][rates.index(min(rates))]
+
+
+def test_checkpoints_without_a_later_optional_field_still_restore():
+    """A field added later as optional (None by default) is filled in; a missing field with a
+    value in the target stays missing, so the restore still refuses it."""
+    target = {"params": {"w": 1}, "env_state": {"pose": 2, "opp_track": None}}
+    old = {"params": {"w": 5}, "env_state": {"pose": 7}}
+    assert ckpt._with_absent_fields(target, old) == {"params": {"w": 5},
+                                                     "env_state": {"pose": 7, "opp_track": None}}
+    assert "pose" not in ckpt._with_absent_fields(target, {"params": {"w": 5},
+                                                           "env_state": {}})["env_state"]

@@ -182,6 +182,22 @@ def check_config(saved: Config, current: Config, allow=RESUME_MUTABLE) -> None:
         raise CheckpointError(f"checkpoint config differs from the requested one ({lines})")
 
 
+def _with_absent_fields(target: dict, sd: dict) -> dict:
+    """`sd` with the optional (None in `target`) fields it lacks added as None, so that
+    checkpoints written before such a field existed still restore; anything else missing
+    stays missing (and is refused by the restore)."""
+    if not isinstance(target, dict) or not isinstance(sd, dict):
+        return sd
+    out = dict(sd)
+    for k, v in target.items():
+        if k not in out:
+            if v is None:
+                out[k] = None
+        else:
+            out[k] = _with_absent_fields(v, out[k])
+    return out
+
+
 def restore(directory, ppo, check: bool = True):
     """Load a checkpoint into a TrainState shaped like `ppo.init`'s (sharded if ppo is).
 
@@ -197,7 +213,8 @@ def restore(directory, ppo, check: bool = True):
         check_config(saved_cfg, ppo.cfg)
     target = jax.eval_shape(ppo.init, jax.random.PRNGKey(0))
     try:
-        state = serialization.from_state_dict(target, sd)
+        state = serialization.from_state_dict(target, _with_absent_fields(
+            serialization.to_state_dict(target), sd))
     except (ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"checkpoint {directory} does not match the train state: {e}") \
             from None
