@@ -79,17 +79,15 @@ def run(policy: Policy, cfg: ControllerConfig, cycles, warmup: int) -> dict:
 
     est_settings = REAL_CAR if cfg.estimator_settings == "real" else SIM_SETTINGS
     ctl = CarController(policy, cfg, log=lambda m: None)
-    fired = []
-    if ctl.estimator is not None:  # mark the cycles that run the LiDAR detector
-        lidar_step = ctl.estimator.lidar_step
-        ctl.estimator.lidar_step = lambda *a, **kw: (fired.append(True), lidar_step(*a, **kw))[1]
+    est = ctl.estimator  # its detector-run counter marks the cycles that run the detector
+    fired = lambda: 0 if est is None else est.n_lidar
     times, after, detect, stops = [], [], [], 0
     for k, (scan, ego, opp, t) in enumerate(cycles):
         ctl.on_pose(ego)
         if cfg.opponent == "estimator" and k % 4 == 0:
             ctl.on_detection(camera_frame(ego, opp, est_settings.camera_mount,
                                           est_settings.depth_offset, cfg.range_model, t))
-        n_fired = len(fired)
+        n_fired = fired()
         t0 = time.perf_counter_ns()
         cmd = ctl.on_scan(scan)
         t1 = time.perf_counter_ns()
@@ -98,7 +96,7 @@ def run(policy: Policy, cfg: ControllerConfig, cycles, warmup: int) -> dict:
         if k >= warmup:
             times.append((t1 - t0) * 1e-6)
             after.append((t2 - t1) * 1e-6)
-            detect.append(len(fired) > n_fired)
+            detect.append(fired() > n_fired)
             stops += cmd.reason is not None
     a = np.array(times)
     det = np.array(detect)

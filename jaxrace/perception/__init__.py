@@ -3,8 +3,10 @@
 * ``events`` (the tracker's input), ``ukf`` (the tracker over numpy / jax.numpy, with
   the raceline-following prediction on a ``Route``),
   ``lidar_detect`` (L-shape detector), ``camera`` (simulated camera detector), ``settings``
-  (real-car and simulation settings) and ``estimator`` (the closed-loop OpponentEstimator):
-  numpy only, run on the car and in the evaluation.
+  (real-car and simulation settings) and ``estimator`` (the closed-loop estimator: the pure
+  ``estimator_step`` and its numpy shell OpponentEstimator): no JAX import; the detectors, the
+  camera model, the tracker and the step are written over an array namespace ``xp``, numpy on
+  the car and in the evaluation, jax.numpy in the env (``jaxrace.env.estimated``).
 * ``logs``: replay, scoring and calibration on the real-car logs.
 * ``study``: the simulated study (JAX rollouts through the env); import it explicitly.
 

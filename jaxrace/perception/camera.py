@@ -1,4 +1,4 @@
-"""Simulated camera opponent detector (numpy): pinhole projection of the opponent's 3-D box
+"""Simulated camera opponent detector: pinhole projection of the opponent's 3-D box
 into a RealSense D435 colour image, a noisy YOLO-like bounding box, the box-height range model
 ``d = a / (h + b) + c``, bearing from the box centre and a depth reading at the box centre.
 
@@ -6,6 +6,11 @@ Frames: base frame x forward, y left, z up [m]; the camera sits at ``mount = (x,
 looking along its own x axis (no pitch/roll). Pixel coordinates: u to the right, v down, origin
 at the top-left corner; the principal point is the image centre. Opponent pose
 ``(x, y, yaw)`` [m, m, rad] in the base frame; its box spans ``z in [0, car_height]``.
+
+The frame simulation is written once over an array namespace ``xp`` (:func:`simulate_frame`:
+numpy on the car and in the study, jax.numpy under ``jit`` / ``vmap`` in the env; this module
+never imports JAX), with its randomness passed in (:func:`draw_noise` draws it from a numpy
+generator); :func:`simulate_detection` is its numpy view. The range-model fit is numpy only.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -20,18 +26,23 @@ from jaxrace.geometry import to_local, to_world
 from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
 __all__ = [
+    "CAMERA_NORMALS",
+    "CAMERA_UNIFORMS",
     "CameraDetection",
+    "CameraFrame",
     "CameraParams",
     "bbox_height",
     "bearing_from_bbox",
     "box_corners",
     "default_range_model",
     "depth_along_ray",
+    "draw_noise",
     "fit_range_model",
     "focal_lengths",
     "project",
     "range_from_height",
     "simulate_detection",
+    "simulate_frame",
     "true_bbox",
 ]
 
@@ -91,41 +102,47 @@ def focal_lengths(p: CameraParams) -> tuple:
             p.height / 2 / math.tan(math.radians(p.vfov_deg) / 2))
 
 
-def box_corners(pose, p: CameraParams) -> np.ndarray:
-    """The opponent box's 8 corners (8, 3) in the base frame."""
+def _corners(xp, pose, p: CameraParams):
     local = np.array([(sx * p.car_length / 2, sy * p.car_width / 2)
                       for sx in (-1, 1) for sy in (-1, 1) for _ in range(2)])
-    xy = to_world(local, np.asarray(pose, float))
-    return np.c_[xy, np.tile([0.0, p.car_height], 4)]
+    xy = to_world(xp.asarray(local, dtype=pose.dtype), pose, xp)
+    z = xp.asarray(np.tile([0.0, p.car_height], 4), dtype=pose.dtype)
+    return xp.concatenate([xy, z[:, None]], axis=-1)
 
 
-def _to_camera(P, p: CameraParams) -> np.ndarray:
+def box_corners(pose, p: CameraParams) -> np.ndarray:
+    """The opponent box's 8 corners (8, 3) in the base frame."""
+    return _corners(np, np.asarray(pose, float), p)
+
+
+def _project(xp, P, p: CameraParams):
     mx, my, mz, myaw = p.mount
-    P = np.asarray(P, float)
-    return np.c_[to_local(P[:, :2], np.array([mx, my, myaw])), P[:, 2] - mz]
+    q = to_local(P[:, :2], xp.asarray([mx, my, myaw], dtype=P.dtype), xp)
+    fx, fy = focal_lengths(p)
+    x = q[:, 0]
+    xs = xp.where(x == 0, 1e-300 if P.dtype == np.float64 else 1e-30, x)
+    return p.width / 2 - fx * q[:, 1] / xs, p.height / 2 - fy * (P[:, 2] - mz) / xs, x
 
 
 def project(P, p: CameraParams):
     """Pixel coordinates ``(u, v)`` of base-frame points (N, 3) and their forward depth x_c."""
-    q = _to_camera(P, p)
-    fx, fy = focal_lengths(p)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = p.width / 2 - fx * q[:, 1] / q[:, 0]
-        v = p.height / 2 - fy * q[:, 2] / q[:, 0]
-    return u, v, q[:, 0]
+    return _project(np, np.asarray(P, float), p)
+
+
+def _true_bbox(xp, pose, p: CameraParams):
+    """Clipped box (4,) [px] and whether it is seen (see :func:`true_bbox`)."""
+    u, v, xc = _project(xp, _corners(xp, pose, p), p)
+    u0, u1 = xp.maximum(xp.min(u), 0.0), xp.minimum(xp.max(u), float(p.width))
+    v0, v1 = xp.maximum(xp.min(v), 0.0), xp.minimum(xp.max(v), float(p.height))
+    seen = xp.all(xc > 0.05) & ~(u1 - u0 < p.min_box_px) & ~(v1 - v0 < p.min_box_px)
+    return xp.stack([u0, v0, u1, v1]), seen
 
 
 def true_bbox(pose, p: CameraParams):
     """Noise-free box ``(u0, v0, u1, v1)`` [px] of the opponent clipped to the image, or None
     when it is (partly) behind the camera, outside the image or smaller than ``min_box_px``."""
-    u, v, xc = project(box_corners(pose, p), p)
-    if np.any(xc <= 0.05):
-        return None
-    u0, u1 = max(u.min(), 0.0), min(u.max(), float(p.width))
-    v0, v1 = max(v.min(), 0.0), min(v.max(), float(p.height))
-    if u1 - u0 < p.min_box_px or v1 - v0 < p.min_box_px:
-        return None
-    return (float(u0), float(v0), float(u1), float(v1))
+    box, seen = _true_bbox(np, np.asarray(pose, float), p)
+    return tuple(float(v) for v in box) if bool(seen) else None
 
 
 def bbox_height(bbox) -> float:
@@ -133,11 +150,14 @@ def bbox_height(bbox) -> float:
     return float(bbox[3] - bbox[1])
 
 
+def _bearing(xp, bbox, p: CameraParams):
+    fx, _ = focal_lengths(p)
+    return xp.arctan((p.width / 2 - 0.5 * (bbox[0] + bbox[2])) / fx)
+
+
 def bearing_from_bbox(bbox, p: CameraParams) -> float:
     """Bearing [rad] of the box centre in the camera frame (pinhole, left positive)."""
-    fx, _ = focal_lengths(p)
-    uc = 0.5 * (bbox[0] + bbox[2])
-    return math.atan((p.width / 2 - uc) / fx)
+    return float(_bearing(np, np.asarray(bbox, float), p))
 
 
 def range_from_height(h, abc):
@@ -233,27 +253,81 @@ def default_range_model(p: CameraParams = CameraParams()) -> tuple:
     return fit_range_model(hs, ds)
 
 
+def _depth_along_ray(xp, pose, bearing, p: CameraParams):
+    """(distance [m], hit) along the camera ray at ``bearing`` to the footprint's near face
+    (slab test; see :func:`depth_along_ray`)."""
+    mx, my, _, myaw = p.mount
+    ang = myaw + bearing
+    d = xp.stack([xp.cos(ang), xp.sin(ang)])
+    ol = to_local(xp.asarray([mx, my], dtype=pose.dtype), pose, xp)  # the ray in the car frame
+    dl = to_local(d, xp.stack([0.0 * pose[2], 0.0 * pose[2], pose[2]]), xp)
+    tmin, tmax, hit = -xp.inf, xp.inf, True
+    for k, half in enumerate((p.car_length / 2, p.car_width / 2)):
+        par = xp.abs(dl[k]) < 1e-12
+        dk = xp.where(par, 1.0, dl[k])
+        t1, t2 = (-half - ol[k]) / dk, (half - ol[k]) / dk
+        tmin = xp.where(par, tmin, xp.maximum(tmin, xp.minimum(t1, t2)))
+        tmax = xp.where(par, tmax, xp.minimum(tmax, xp.maximum(t1, t2)))
+        hit = hit & ~(par & (xp.abs(ol[k]) > half))
+    hit = hit & ~(tmax < xp.maximum(tmin, 0.0))
+    return xp.where(tmin > 0, tmin, tmax), hit
+
+
 def depth_along_ray(pose, bearing: float, p: CameraParams) -> float:
     """Distance [m] from the camera along the ground-plane ray at ``bearing`` (camera frame)
     to the opponent footprint's near face; NaN if the ray misses the car."""
-    mx, my, _, myaw = p.mount
-    a = myaw + bearing
-    d = np.array([math.cos(a), math.sin(a)])
-    pose = np.asarray(pose, float)
-    ol = to_local(np.array([mx, my]), pose)  # the ray in the car frame
-    dl = to_local(d, np.array([0.0, 0.0, pose[2]]))
-    half = np.array([p.car_length / 2, p.car_width / 2])
-    tmin, tmax = -math.inf, math.inf
-    for k in range(2):  # slab intersection
-        if abs(dl[k]) < 1e-12:
-            if abs(ol[k]) > half[k]:
-                return math.nan
-            continue
-        t1, t2 = (-half[k] - ol[k]) / dl[k], (half[k] - ol[k]) / dl[k]
-        tmin, tmax = max(tmin, min(t1, t2)), min(tmax, max(t1, t2))
-    if tmax < max(tmin, 0.0):
-        return math.nan
-    return float(tmin if tmin > 0 else tmax)
+    d, hit = _depth_along_ray(np, np.asarray(pose, float), np.float64(bearing), p)
+    return float(d) if bool(hit) else math.nan
+
+
+# pre-drawn randomness of one camera frame (numpy and JAX draw the same layout)
+CAMERA_UNIFORMS = 7  # miss, false positive, its box (height, width, u0, v0), depth dropout
+CAMERA_NORMALS = 6   # the 4 box edges, their common horizontal shift, the depth error
+
+
+class CameraFrame(NamedTuple):
+    """One simulated frame (fixed shapes): ``valid`` (a box was reported), ``bbox`` (4,) [px],
+    ``r_yolo`` [m], ``bearing`` [rad], ``depth`` [m] (``r_yolo`` after a dropout) and
+    ``false_positive``; the numbers are meaningless where not ``valid``."""
+
+    valid: Any
+    bbox: Any
+    r_yolo: Any
+    bearing: Any
+    depth: Any
+    false_positive: Any
+
+
+def simulate_frame(xp, pose, p: CameraParams, abc, visible, uniform, normal) -> CameraFrame:
+    """:func:`simulate_detection` over an array namespace ``xp`` (jittable), with its
+    randomness given: ``uniform`` (CAMERA_UNIFORMS,) in [0, 1), ``normal`` (CAMERA_NORMALS,)
+    standard normal; ``visible`` a bool (array)."""
+    pose = xp.asarray(pose)
+    box, seen = _true_bbox(xp, pose, p)
+    det = visible & seen & (uniform[0] >= p.miss_prob)
+    nb = box + p.pixel_sigma * normal[:4]
+    shift = p.center_sigma * normal[4]
+    u0, u2 = nb[0] + shift, nb[2] + shift
+    nb = xp.stack([u0, nb[1], xp.maximum(u2, u0 + 1.0), xp.maximum(nb[3], nb[1] + 1.0)])
+    fp = ~det & (uniform[1] < p.false_positive_rate)
+    h = 10.0 + (0.5 * p.height - 10.0) * uniform[2]
+    w = 10.0 + (0.5 * p.width - 10.0) * uniform[3]
+    fu0 = (p.width - w) * uniform[4]
+    fv0 = (p.height - h) * uniform[5]
+    bbox = xp.where(det, nb, xp.stack([fu0, fv0, fu0 + w, fv0 + h]))
+    a, b, c = abc
+    r_yolo = a / (bbox[3] - bbox[1] + b) + c
+    bearing = _bearing(xp, bbox, p)
+    d, hit = _depth_along_ray(xp, pose, bearing, p)
+    d_ok = ~fp & hit
+    d = d + (p.depth_sigma0 + p.depth_sigma_r2 * d ** 2) * normal[5]
+    depth = xp.where(d_ok & ~(uniform[6] < p.depth_dropout), d, r_yolo)
+    return CameraFrame(det | fp, bbox, r_yolo, bearing, depth, fp)
+
+
+def draw_noise(rng: np.random.Generator):
+    """One frame's randomness from a numpy generator: ``(uniform, normal)``."""
+    return rng.random(CAMERA_UNIFORMS), rng.standard_normal(CAMERA_NORMALS)
 
 
 def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None,
@@ -267,31 +341,13 @@ def simulate_detection(pose, p: CameraParams, rng: np.random.Generator, abc=None
     the near face plus noise, replaced by ``r_yolo`` with probability ``depth_dropout``. With no
     detection, a false positive (random box) is returned with probability
     ``false_positive_rate`` (flagged ``false_positive``). ``visible=False`` (e.g. the car is
-    occluded by a wall) leaves only the false positives.
+    occluded by a wall) leaves only the false positives. Draws :func:`draw_noise` from ``rng``
+    and runs :func:`simulate_frame`.
     """
     abc = default_range_model(p) if abc is None else abc
-    box = true_bbox(pose, p) if visible else None
-    if box is not None and rng.random() >= p.miss_prob:
-        nb = np.asarray(box) + p.pixel_sigma * rng.standard_normal(4)
-        if p.center_sigma > 0:
-            nb[[0, 2]] += p.center_sigma * rng.standard_normal()
-        nb[2] = max(nb[2], nb[0] + 1.0)
-        nb[3] = max(nb[3], nb[1] + 1.0)
-        nb = tuple(float(v) for v in nb)
-        fp = False
-    elif rng.random() < p.false_positive_rate:
-        h = rng.uniform(10.0, 0.5 * p.height)
-        w = rng.uniform(10.0, 0.5 * p.width)
-        u0 = rng.uniform(0.0, p.width - w)
-        v0 = rng.uniform(0.0, p.height - h)
-        nb, fp = (u0, v0, u0 + w, v0 + h), True
-    else:
+    u, n = draw_noise(rng)
+    f = simulate_frame(np, np.asarray(pose, float), p, abc, np.bool_(visible), u, n)
+    if not bool(f.valid):
         return None
-    r_yolo = float(range_from_height(bbox_height(nb), abc))
-    bearing = bearing_from_bbox(nb, p)
-    depth = math.nan if fp else depth_along_ray(pose, bearing, p)
-    if math.isfinite(depth):
-        depth += (p.depth_sigma0 + p.depth_sigma_r2 * depth ** 2) * rng.standard_normal()
-    if not math.isfinite(depth) or rng.random() < p.depth_dropout:
-        depth = r_yolo
-    return CameraDetection(nb, r_yolo, bearing, float(depth), fp)
+    return CameraDetection(tuple(float(v) for v in f.bbox), float(f.r_yolo), float(f.bearing),
+                           float(f.depth), bool(f.false_positive))

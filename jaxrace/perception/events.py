@@ -19,6 +19,7 @@ from .settings import REAL_CAR, PoseSettings
 __all__ = [
     "Event",
     "camera_detection_event",
+    "camera_measurement",
     "camera_event",
     "depth_is_valid",
     "lidar_detections_event",
@@ -54,17 +55,30 @@ def lidar_event(t: float, centres, row: int = -1, max_candidates: int | None = N
     return Event(float(t), ukf.LIDAR, Z, valid, np.array([True, True, False]), row)
 
 
+def _depth_ok(xp, r_yolo, depth, s: PoseSettings):
+    """:func:`depth_is_valid` over an array namespace (NaN-safe, no branches)."""
+    fin = xp.isfinite(depth) & (depth > 0) & ~(depth == r_yolo) & ~(depth < s.depth_min)
+    lo, hi = s.depth_ratio
+    ry = xp.isfinite(r_yolo) & (r_yolo > 0)
+    return fin & (~ry | ((lo * r_yolo <= depth) & (depth <= hi * r_yolo)))
+
+
 def depth_is_valid(r_yolo: float, depth: float, s: PoseSettings = REAL_CAR) -> bool:
     """Depth reading usable: finite, not the repeated YOLO range (``depth == r_yolo`` exactly
     is the logger's fallback), at least ``s.depth_min`` and within ``s.depth_ratio`` x YOLO."""
-    if not (np.isfinite(depth) and depth > 0):
-        return False
-    if depth == r_yolo or depth < s.depth_min:
-        return False
-    if np.isfinite(r_yolo) and r_yolo > 0:
-        lo, hi = s.depth_ratio
-        return bool(lo * r_yolo <= depth <= hi * r_yolo)
-    return True
+    return bool(_depth_ok(np, np.float64(r_yolo), np.float64(depth), s))
+
+
+def camera_measurement(xp, r_yolo, bearing, depth, s: PoseSettings):
+    """The tracker's camera input ``(Z (1, NZ), valid (1,), mask (NZ,))`` from one reading
+    (NaN / <= 0 YOLO range = none; NaN bearing = no detection; depth validity by
+    :func:`depth_is_valid`), over an array namespace ``xp`` (see :func:`camera_event`)."""
+    has_y = xp.isfinite(r_yolo) & (r_yolo > 0)
+    has_d = _depth_ok(xp, r_yolo, depth, s)
+    ok = xp.isfinite(bearing) & (has_y | has_d)
+    z = xp.stack([xp.where(has_y, r_yolo, 0.0), xp.where(ok, bearing, 0.0),
+                  xp.where(has_d, depth, 0.0)])
+    return z[None, :], ok[None], xp.stack([has_y, has_y | True, has_d])
 
 
 def camera_event(t: float, r_yolo: float, bearing: float, depth: float = math.nan,
@@ -72,11 +86,9 @@ def camera_event(t: float, r_yolo: float, bearing: float, depth: float = math.na
     """Camera event from one detection: YOLO range [m] (NaN/<=0 = none), bearing [rad] and
     depth at the box centre [m] (NaN = none; validity by :func:`depth_is_valid`). A NaN
     bearing means no detection (``valid`` false)."""
-    has_y = bool(np.isfinite(r_yolo) and r_yolo > 0)
-    has_d = depth_is_valid(r_yolo, depth, s)
-    ok = bool(np.isfinite(bearing)) and (has_y or has_d)
-    Z = np.array([[r_yolo if has_y else 0.0, bearing if ok else 0.0, depth if has_d else 0.0]])
-    return Event(float(t), ukf.CAMERA, Z, np.array([ok]), np.array([has_y, True, has_d]), row)
+    Z, valid, mask = camera_measurement(np, np.float64(r_yolo), np.float64(bearing),
+                                        np.float64(depth), s)
+    return Event(float(t), ukf.CAMERA, Z, valid, mask, row)
 
 
 def lidar_detections_event(dets: list, t: float, max_candidates: int | None = None) -> Event:

@@ -1,4 +1,10 @@
-"""LiDAR opponent detector (numpy): scan -> points -> clusters -> L-shape boxes -> car centres.
+"""LiDAR opponent detector: scan -> points -> clusters -> L-shape boxes -> car centres.
+
+Written once over an array namespace ``xp`` with static shapes (:func:`detect`: numpy on the
+car, jax.numpy under ``jit`` / ``vmap`` in the env; this module never imports JAX): a fixed
+number of cluster slots (``DetectorParams.max_clusters``) and of points per cluster
+(``max_points``), masks instead of variable-length lists. :func:`detect_cars`,
+:func:`lshape_fit` and :func:`car_centre` are its numpy views with Python objects.
 
 Pipeline
 --------
@@ -18,14 +24,16 @@ Pipeline
 4. :func:`car_centre`: the visible L only covers the near sides; with the known car size
    (jaxrace.vehicle's, 0.58 x 0.31 m) each axis is extended away from the sensor to give the
    box centre and yaw (yaw modulo pi).
-5. :func:`detect_cars`: keeps clusters whose visible extent fits a car (walls and other long
-   straight clusters are rejected) and returns candidate centres for the tracker's gating.
+5. :func:`detect` / :func:`detect_cars`: keeps clusters whose visible extent fits a car (walls
+   and other long straight clusters are rejected) and returns candidate centres for the
+   tracker's gating.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -35,9 +43,11 @@ __all__ = [
     "CRITERIA",
     "Box",
     "Detection",
+    "Detections",
     "DetectorParams",
     "adaptive_breakpoints",
     "car_centre",
+    "detect",
     "detect_cars",
     "lshape_fit",
     "scan_to_points",
@@ -64,6 +74,8 @@ class DetectorParams:
     size_tol: float = 0.12         # allowed excess of the visible extent over the car size [m]
     min_extent: float = 0.08       # clusters whose longest visible side is shorter are dropped [m]
     max_missing: int | None = None  # more consecutive no-return beams always break a cluster
+    max_clusters: int = 16         # candidate clusters fitted per scan (the nearest ones)
+    max_points: int = 128          # points per fitted cluster (larger ones evenly subsampled)
 
     def __post_init__(self):
         if self.criterion not in CRITERIA:
@@ -76,6 +88,9 @@ class DetectorParams:
             raise ValueError(f"min_points must be >= 2, got {self.min_points}")
         if self.max_missing is not None and self.max_missing < 0:
             raise ValueError(f"max_missing must be None or >= 0, got {self.max_missing}")
+        if self.max_clusters < 1 or self.max_points < max(self.min_points, 2):
+            raise ValueError(f"need max_clusters >= 1 and max_points >= min_points, got "
+                             f"{self.max_clusters} and {self.max_points}")
 
 
 @dataclass(frozen=True)
@@ -106,6 +121,32 @@ class Detection:
     points: np.ndarray
 
 
+class Detections(NamedTuple):
+    """Fixed-shape detector output (K = ``DetectorParams.max_clusters`` slots, nearest first,
+    padded after the detections with ``valid`` False). LiDAR frame, m / rad.
+
+    ``centre`` (K, 2) and ``yaw`` (K,) of the car boxes (yaw mod pi); ``theta`` (K,), ``c1`` /
+    ``c2`` (K, 2) (min, max) extents and ``score`` (K,) of the fitted boxes; ``start`` /
+    ``count`` (K,) the cluster's run in ``points`` (N, 2), the valid returns in beam order
+    (padded with zeros after ``num_points``)."""
+
+    centre: Any
+    yaw: Any
+    valid: Any
+    theta: Any
+    c1: Any
+    c2: Any
+    score: Any
+    start: Any
+    count: Any
+    points: Any
+    num_points: Any
+
+
+def _valid_returns(xp, r, range_min, range_max):
+    return xp.isfinite(r) & (r > 0) & (r >= range_min) & (r <= range_max)
+
+
 def scan_to_points(ranges, angle_min: float, angle_increment: float,
                    range_min: float = 0.0, range_max: float = math.inf):
     """Valid returns of a scan as ``(points (M, 2), angles (M,), index (M,))``."""
@@ -115,10 +156,26 @@ def scan_to_points(ranges, angle_min: float, angle_increment: float,
     if not (np.isfinite(angle_increment) and angle_increment > 0):
         raise ValueError(f"angle_increment must be > 0 [rad], got {angle_increment}")
     a = angle_min + angle_increment * np.arange(len(r))
-    ok = np.isfinite(r) & (r > 0) & (r >= range_min) & (r <= range_max)
+    ok = _valid_returns(np, r, range_min, range_max)
     idx = np.flatnonzero(ok)
     pts = np.c_[r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])]
     return pts, a[ok], idx
+
+
+def _breaks(xp, pts, angles, index, lambda_deg, sigma_r, max_missing):
+    """Breakpoint flags (M-1,) between consecutive points (Borges & Aldon; see
+    :func:`adaptive_breakpoints`)."""
+    lam = math.radians(lambda_deg)
+    dphi = xp.abs(angles[1:] - angles[:-1])
+    r_prev = xp.hypot(pts[:-1, 0], pts[:-1, 1])
+    gap = xp.hypot(pts[1:, 0] - pts[:-1, 0], pts[1:, 1] - pts[:-1, 1])
+    denom = xp.sin(lam - dphi)
+    dmax = xp.where(denom > 1e-6, r_prev * xp.sin(dphi) / xp.maximum(denom, 1e-6), xp.inf)
+    dmax = xp.where(dphi < lam, dmax, 0.0) + 3.0 * sigma_r  # beyond lambda: always break
+    brk = gap > dmax
+    if index is not None and max_missing is not None:
+        brk = brk | ((index[1:] - index[:-1]) > max_missing + 1)
+    return brk
 
 
 def adaptive_breakpoints(points, angles, lambda_deg: float = 10.0, sigma_r: float = 0.01,
@@ -130,50 +187,95 @@ def adaptive_breakpoints(points, angles, lambda_deg: float = 10.0, sigma_r: floa
     this, a far return next to a run of out-of-range beams widens the threshold enough to
     bridge to a near object)."""
     pts = np.asarray(points, dtype=float)
-    n = len(pts)
-    if n == 0:
+    if len(pts) == 0:
         return np.zeros(0, dtype=int)
-    lam = math.radians(lambda_deg)
-    dphi = np.abs(np.diff(angles))
-    r_prev = np.hypot(pts[:-1, 0], pts[:-1, 1])
-    gap = np.hypot(*(pts[1:] - pts[:-1]).T)
-    denom = np.sin(lam - dphi)
-    dmax = np.where(denom > 1e-6, r_prev * np.sin(dphi) / np.maximum(denom, 1e-6), np.inf)
-    dmax = np.where(dphi < lam, dmax, 0.0) + 3.0 * sigma_r  # beyond lambda: always break
-    brk = gap > dmax
-    if index is not None and max_missing is not None:
-        brk |= np.diff(np.asarray(index)) > max_missing + 1
+    idx = None if index is None else np.asarray(index)
+    brk = _breaks(np, pts, np.asarray(angles, float), idx, lambda_deg, sigma_r, max_missing)
     return np.concatenate([[0], np.cumsum(brk)]).astype(int)
 
 
-def _edge_dist(c):
-    """Per point distance (T, M) to the min or the max edge, whichever whole side is closer."""
-    dmin = c - c.min(axis=1, keepdims=True)
-    dmax = c.max(axis=1, keepdims=True) - c
-    use_min = np.linalg.norm(dmin, axis=1) < np.linalg.norm(dmax, axis=1)
-    return np.where(use_min[:, None], dmin, dmax)
+def _scan_max(xp, a, seg=None):
+    """Inclusive running maximum along the last axis (log-step doubling: any ``xp``, static
+    shapes); with ``seg`` (same shape, non-decreasing labels) restarted at every new label."""
+    n = a.shape[-1]
+    k = 1
+    while k < n:
+        prev = xp.concatenate([a[..., :k], a[..., :-k]], axis=-1)
+        if seg is None:
+            a = xp.maximum(a, prev)
+        else:
+            same = xp.concatenate([seg[..., :k], seg[..., :-k]], axis=-1) == seg
+            a = xp.where(same, xp.maximum(a, prev), a)
+        k *= 2
+    return a
 
 
-def _scores(pts, thetas, criterion, d0):
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    C1 = c * pts[None, :, 0] + s * pts[None, :, 1]
-    C2 = -s * pts[None, :, 0] + c * pts[None, :, 1]
+def _masked_min_max(xp, C, m):
+    return (xp.min(xp.where(m, C, xp.inf), axis=-1, keepdims=True),
+            xp.max(xp.where(m, C, -xp.inf), axis=-1, keepdims=True))
+
+
+def _edge_dist(xp, C, m):
+    """Per point distance (..., T, M) to the min or the max edge, whichever whole side (over
+    the points of mask ``m``) is closer."""
+    lo, hi = _masked_min_max(xp, C, m)
+    dmin, dmax = C - lo, hi - C
+    nmin = xp.sum(xp.where(m, dmin * dmin, 0.0), axis=-1, keepdims=True)
+    nmax = xp.sum(xp.where(m, dmax * dmax, 0.0), axis=-1, keepdims=True)
+    return xp.where(nmin < nmax, dmin, dmax)
+
+
+def _scores(xp, pts, mask, thetas, criterion, d0):
+    """Criterion scores (..., T) of the points (..., M, 2) where ``mask`` (..., M), at the
+    axis angles ``thetas`` (..., T) [rad]."""
+    c, s = xp.cos(thetas)[..., :, None], xp.sin(thetas)[..., :, None]
+    px, py = pts[..., None, :, 0], pts[..., None, :, 1]
+    m = mask[..., None, :]
+    C1 = c * px + s * py
+    C2 = -s * px + c * py
     if criterion == "area":
-        return -(np.ptp(C1, axis=1) * np.ptp(C2, axis=1))
-    D1, D2 = _edge_dist(C1), _edge_dist(C2)
+        lo1, hi1 = _masked_min_max(xp, C1, m)
+        lo2, hi2 = _masked_min_max(xp, C2, m)
+        return -((hi1 - lo1) * (hi2 - lo2))[..., 0]
+    D1, D2 = _edge_dist(xp, C1, m), _edge_dist(xp, C2, m)
     if criterion == "closeness":
-        return np.sum(1.0 / np.maximum(np.minimum(D1, D2), d0), axis=1)
+        return xp.sum(xp.where(m, 1.0 / xp.maximum(xp.minimum(D1, D2), d0), 0.0), axis=-1)
     # variance: points split by which edge is nearer
-    m1 = D1 < D2
-    m2 = ~m1
+    near1 = D1 < D2
 
-    def _var(D, m):
-        cnt = m.sum(axis=1)
-        mu = np.where(cnt > 0, (D * m).sum(axis=1) / np.maximum(cnt, 1), 0.0)
-        v = (((D - mu[:, None]) ** 2) * m).sum(axis=1) / np.maximum(cnt, 1)
-        return np.where(cnt > 0, v, 0.0)
+    def _var(D, mk):
+        cnt = xp.sum(mk, axis=-1)
+        den = xp.maximum(cnt, 1)
+        mu = xp.sum(xp.where(mk, D, 0.0), axis=-1) / den
+        v = xp.sum(xp.where(mk, (D - mu[..., None]) ** 2, 0.0), axis=-1) / den
+        return xp.where(cnt > 0, v, 0.0)
 
-    return -(_var(D1, m1) + _var(D2, m2))
+    return -(_var(D1, near1 & m) + _var(D2, ~near1 & m))
+
+
+def _fit(xp, pts, mask, criterion, dtheta_deg, d0, refine):
+    """Masked L-shape fit of clusters (..., M, 2): ``(theta, c1 (..., 2), c2 (..., 2), score)``
+    (see :func:`lshape_fit`)."""
+    step = math.radians(dtheta_deg)
+    grid = np.arange(0.0, math.pi / 2 - 1e-12, step)
+    lead = pts.shape[:-2]
+    thetas = xp.broadcast_to(xp.asarray(grid, dtype=pts.dtype), lead + grid.shape)
+    sc = _scores(xp, pts, mask, thetas, criterion, d0)
+    best = xp.take_along_axis(thetas, xp.argmax(sc, axis=-1)[..., None], axis=-1)
+    if refine:
+        fine = xp.mod(best + xp.asarray(np.linspace(-step, step, 21), dtype=pts.dtype),
+                      math.pi / 2)
+        scf = _scores(xp, pts, mask, fine, criterion, d0)
+        best = xp.take_along_axis(fine, xp.argmax(scf, axis=-1)[..., None], axis=-1)
+    th = best[..., 0]
+    c, s = xp.cos(th)[..., None], xp.sin(th)[..., None]
+    C1 = c * pts[..., 0] + s * pts[..., 1]
+    C2 = -s * pts[..., 0] + c * pts[..., 1]
+    lo1, hi1 = _masked_min_max(xp, C1, mask)
+    lo2, hi2 = _masked_min_max(xp, C2, mask)
+    score = _scores(xp, pts, mask, best, criterion, d0)[..., 0]
+    return (th, xp.concatenate([lo1, hi1], axis=-1), xp.concatenate([lo2, hi2], axis=-1),
+            score)
 
 
 def lshape_fit(points, criterion: str = "variance", dtheta_deg: float = 1.0,
@@ -184,24 +286,40 @@ def lshape_fit(points, criterion: str = "variance", dtheta_deg: float = 1.0,
         raise ValueError(f"lshape_fit needs (M >= 2, 2) points, got shape {pts.shape}")
     if criterion not in CRITERIA:
         raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
-    step = math.radians(dtheta_deg)
-    thetas = np.arange(0.0, math.pi / 2 - 1e-12, step)
-    sc = _scores(pts, thetas, criterion, d0)
-    best = thetas[int(np.argmax(sc))]
-    if refine:
-        fine = (best + np.linspace(-step, step, 21)) % (math.pi / 2)
-        scf = _scores(pts, fine, criterion, d0)
-        best = fine[int(np.argmax(scf))]
-    th = float(best)
+    th, c1, c2, score = _fit(np, pts, np.ones(len(pts), bool), criterion, dtheta_deg, d0,
+                             refine)
+    return _box(float(th), c1, c2, float(score))
+
+
+def _box(th, c1, c2, score) -> Box:
     e1 = np.array([math.cos(th), math.sin(th)])
     e2 = np.array([-math.sin(th), math.cos(th)])
-    C1, C2 = pts @ e1, pts @ e2
-    c1 = (float(C1.min()), float(C1.max()))
-    c2 = (float(C2.min()), float(C2.max()))
+    c1 = (float(c1[0]), float(c1[1]))
+    c2 = (float(c2[0]), float(c2[1]))
     corners = np.array([a * e1 + b * e2 for a, b in
                         ((c1[0], c2[0]), (c1[1], c2[0]), (c1[1], c2[1]), (c1[0], c2[1]))])
-    score = float(_scores(pts, np.array([th]), criterion, d0)[0])
     return Box(th, c1, c2, corners, score)
+
+
+def _centres(xp, theta, c1, c2, car_length, car_width, sensor=(0.0, 0.0)):
+    """Centres (..., 2) and yaws (...) of cars of known size from their visible boxes
+    (``theta`` (...), extents ``c1``, ``c2`` (..., 2)); see :func:`car_centre`."""
+    ext0, ext1 = c1[..., 1] - c1[..., 0], c2[..., 1] - c2[..., 0]
+    first = ext0 >= ext1
+    long0 = xp.where(xp.maximum(ext0, ext1) > car_width + 0.02, first, ~first)
+    c, s = xp.cos(theta), xp.sin(theta)
+    e1 = xp.stack([c, s], axis=-1)
+    e2 = xp.stack([-s, c], axis=-1)
+    cc = []
+    for e, ext, d in ((e1, c1, xp.where(long0, car_length, car_width)),
+                      (e2, c2, xp.where(long0, car_width, car_length))):
+        lo, hi = ext[..., 0], ext[..., 1]
+        sp = sensor[0] * e[..., 0] + sensor[1] * e[..., 1]
+        mid = (hi - lo >= d) | ((lo <= sp) & (sp <= hi))
+        cc.append(xp.where(mid, 0.5 * (lo + hi), xp.where(sp < lo, lo + 0.5 * d, hi - 0.5 * d)))
+    centre = cc[0][..., None] * e1 + cc[1][..., None] * e2
+    yaw = theta + xp.where(long0, 0.0, math.pi / 2)
+    return centre, xp.mod(yaw + math.pi / 2, math.pi) - math.pi / 2
 
 
 def car_centre(box: Box, car_length: float = CAR_LENGTH, car_width: float = CAR_WIDTH,
@@ -214,60 +332,98 @@ def car_centre(box: Box, car_length: float = CAR_LENGTH, car_width: float = CAR_
     the sensor: centre = near edge + size / 2, or the middle of the visible extent when the
     sensor lies within it (face seen head-on) or the extent already reaches the size.
     """
-    ext = box.extents
-    e1 = np.array([math.cos(box.theta), math.sin(box.theta)])
-    e2 = np.array([-math.sin(box.theta), math.cos(box.theta)])
-    if max(ext) > car_width + 0.02:
-        long_axis = 0 if ext[0] >= ext[1] else 1
-    else:
-        long_axis = 1 if ext[0] >= ext[1] else 0
-    size = [car_width, car_width]
-    size[long_axis] = car_length
-    s = np.asarray(sensor, dtype=float)
-    cc = []
-    for e, (lo, hi), d in ((e1, box.c1, size[0]), (e2, box.c2, size[1])):
-        sp = float(s @ e)
-        if hi - lo >= d or lo <= sp <= hi:
-            cc.append(0.5 * (lo + hi))
-        elif sp < lo:
-            cc.append(lo + 0.5 * d)
-        else:
-            cc.append(hi - 0.5 * d)
-    centre = cc[0] * e1 + cc[1] * e2
-    yaw = box.theta + (0.0 if long_axis == 0 else math.pi / 2)
-    yaw = (yaw + math.pi / 2) % math.pi - math.pi / 2
-    return centre, yaw
+    centre, yaw = _centres(np, np.float64(box.theta), np.asarray(box.c1, float),
+                           np.asarray(box.c2, float), car_length, car_width,
+                           tuple(float(v) for v in sensor))
+    return centre, float(yaw)
+
+
+def detect(xp, ranges, angle_min: float, angle_increment: float,
+           params: DetectorParams = DetectorParams(), focus=None, focus_ok=True) -> Detections:
+    """The detector over an array namespace ``xp`` (numpy or jax.numpy; jittable, static
+    shapes): car candidates of one scan (N,) [m] as :class:`Detections`.
+
+    The valid returns are compacted to the front in beam order and split at the adaptive
+    breakpoints. A cluster is a candidate if it has ``min_points`` returns and spreads no
+    farther from its first point than the diagonal of the largest car-sized box (no rectangle
+    holding it could fit a car); the ``max_clusters`` candidates nearest the sensor (by their
+    first point; with ``focus`` (2,) [m, LiDAR frame], where ``focus_ok``, nearest to that
+    point: the tracker's predicted opponent, so that wall pieces do not crowd it out) are
+    L-shape fitted, each on at most ``max_points`` of its points (evenly
+    subsampled, first and last kept). A fitted box is a car if its longest visible side is in
+    [min_extent, car_length + size_tol] and its shortest at most ``car_width + size_tol``.
+    """
+    p = params
+    f = float if xp is np else None
+    r = xp.asarray(ranges, dtype=f)
+    n = r.shape[-1]
+    beams = xp.arange(n)
+    a = angle_min + angle_increment * beams
+    ok = _valid_returns(xp, r, p.range_min, p.range_max)
+    rs = xp.where(ok, r, 0.0)
+    order = xp.argsort(xp.where(ok, 0, 1), stable=True)  # valid returns first, in beam order
+    nv = xp.sum(ok)
+    live = beams < nv
+    pts = xp.stack([rs * xp.cos(a), rs * xp.sin(a)], axis=-1)[order]
+    brk = _breaks(xp, pts, a[order], order, p.lambda_deg, p.sigma_r, p.max_missing)
+    start_flag = xp.concatenate([xp.ones(1, bool), brk | ~live[1:]])
+    end_flag = xp.concatenate([start_flag[1:], xp.ones(1, bool)])
+    label = xp.cumsum(start_flag)
+    first = _scan_max(xp, xp.where(start_flag, beams, 0))
+    last = (n - 1) - _scan_max(xp, xp.where(end_flag, n - 1 - beams, 0)[::-1])[::-1]
+    count = last - first + 1
+    spread = xp.hypot(pts[:, 0] - pts[first, 0], pts[:, 1] - pts[first, 1])
+    spread = _scan_max(xp, spread, label)  # at a cluster's last point: its spread
+    diag = math.hypot(p.car_length + p.size_tol, p.car_width + p.size_tol)
+    cand = live & end_flag & (count >= p.min_points) & (spread <= diag + 1e-9)
+    fx, fy = (0.0, 0.0) if focus is None else (xp.where(focus_ok, focus[0], 0.0),
+                                                xp.where(focus_ok, focus[1], 0.0))
+    key = xp.where(cand, xp.hypot(pts[first, 0] - fx, pts[first, 1] - fy), xp.inf)
+    K = p.max_clusters
+    sel = xp.argsort(key, stable=True)[:K]
+    K = sel.shape[0]
+    M = p.max_points
+    if xp is np:  # concrete: fit only the candidates (first in sel), on as many points as used
+        sel = sel[:max(1, int(cand[sel].sum()))]
+        M = min(M, max(p.min_points, int(count[sel].max())))
+    sel_ok = cand[sel]
+    s0, cnt = first[sel], xp.where(sel_ok, count[sel], 1)
+    off = xp.arange(M)
+    sub = xp.floor(off * ((cnt[:, None] - 1) / (M - 1)) + 0.5).astype(off.dtype)
+    take = xp.where(cnt[:, None] <= M, off, sub)
+    gi = xp.clip(s0[:, None] + take, 0, n - 1)
+    cp = pts[gi]  # (K, M, 2)
+    cm = off < cnt[:, None]
+    th, c1, c2, score = _fit(xp, cp, cm, p.criterion, p.dtheta_deg, p.d0, p.refine)
+    e0, e1 = c1[:, 1] - c1[:, 0], c2[:, 1] - c2[:, 0]
+    lo, hi = xp.minimum(e0, e1), xp.maximum(e0, e1)
+    car = (sel_ok & (hi >= p.min_extent) & (hi <= p.car_length + p.size_tol)
+           & (lo <= p.car_width + p.size_tol))
+    centre, yaw = _centres(xp, th, c1, c2, p.car_length, p.car_width)
+    rank = xp.argsort(xp.where(car, xp.hypot(centre[:, 0], centre[:, 1]), xp.inf), stable=True)
+    out = [a[rank] for a in (centre, yaw, car, th, c1, c2, score, s0, cnt)]
+    if len(rank) < K:  # numpy's trimmed slots, padded back (invalid)
+        out = [np.concatenate([a, np.zeros((K - len(a),) + a.shape[1:], a.dtype)]) for a in out]
+    return Detections(*out, pts, nv)
 
 
 def detect_cars(ranges, angle_min: float, angle_increment: float,
-                params: DetectorParams = DetectorParams()) -> list:
-    """Car candidates in a scan, nearest first: list of :class:`Detection` (LiDAR frame).
-
-    A cluster is kept if it has ``min_points`` returns and its fitted box fits a car:
-    longest visible side in [min_extent, car_length + size_tol] and shortest side at most
-    ``car_width + size_tol`` (or ``car_length + size_tol`` when the longer side is a width).
-    """
-    p = params
-    pts, ang, idx = scan_to_points(ranges, angle_min, angle_increment, p.range_min, p.range_max)
-    labels = adaptive_breakpoints(pts, ang, p.lambda_deg, p.sigma_r, idx, p.max_missing)
+                params: DetectorParams = DetectorParams(), focus=None) -> list:
+    """Car candidates in a scan, nearest first: list of :class:`Detection` (LiDAR frame), from
+    :func:`detect` (numpy; ``focus`` (2,) or None as there)."""
+    r = np.asarray(ranges, dtype=float)
+    if r.ndim != 1:
+        raise ValueError(f"ranges must be 1-D, got shape {r.shape}")
+    if not (np.isfinite(angle_increment) and angle_increment > 0):
+        raise ValueError(f"angle_increment must be > 0 [rad], got {angle_increment}")
+    if len(r) == 0:
+        return []
+    d = detect(np, r, angle_min, angle_increment, params,
+               None if focus is None else np.asarray(focus, float))
     out = []
-    # any rectangle holding a cluster is at least as long (diagonal) as the cluster's spread
-    # from its first point, so clusters spreading beyond the largest car-sized box's diagonal
-    # can be dropped before the (costly) L-shape fit without changing the result
-    diag = math.hypot(p.car_length + p.size_tol, p.car_width + p.size_tol)
-    for k in np.unique(labels):
-        cp = pts[labels == k]
-        if len(cp) < p.min_points:
-            continue
-        if np.max(np.hypot(*(cp - cp[0]).T)) > diag + 1e-9:
-            continue
-        box = lshape_fit(cp, p.criterion, p.dtheta_deg, p.d0, p.refine)
-        lo, hi = sorted(box.extents)
-        if hi < p.min_extent or hi > p.car_length + p.size_tol:
-            continue
-        if lo > p.car_width + p.size_tol:
-            continue
-        centre, yaw = car_centre(box, p.car_length, p.car_width)
-        out.append(Detection(centre, yaw, box, cp))
-    out.sort(key=lambda d: float(np.hypot(*d.centre)))
+    for k in np.flatnonzero(d.valid):
+        s, c = int(d.start[k]), int(d.count[k])
+        out.append(Detection(np.asarray(d.centre[k], float), float(d.yaw[k]),
+                             _box(float(d.theta[k]), d.c1[k], d.c2[k], float(d.score[k])),
+                             d.points[s:s + c]))
     return out

@@ -372,7 +372,7 @@ def process_episode(ep: Episode, cfg: SimConfig = SimConfig(),
         t = float(ep.t[k])
         truth = gt[k, :2]
         if lidar_tick[k]:
-            cen, yaws = est.sense_lidar(ep.scan[k])
+            cen, yaws = est.sense_lidar(ep.scan[k], est.focus(t, odom[k], loc[k]))
             info = est.lidar_step(t, cen, odom[k], odom_vel[k], yaws, pose=loc[k])
             cnt["lidar_events"] += 1
             base = ukf.from_sensor_frame(cen, lidar_true_mount) if len(cen) else cen
@@ -641,7 +641,8 @@ def calibrate_sim_settings(episodes=20, track: str | None = None,
         for k in range(len(ep.t)):
             t = ep.t[k] + 100.0 * i
             if lidar_tick[k]:
-                cen, _ = est.sense_lidar(ep.scan[k])
+                cen, _ = est.sense_lidar(  # the candidates around the truth
+                    ep.scan[k], ukf.to_sensor_frame(gt[k, :2], (sn.lidar_offset, 0.0, 0.0)))
                 base_c = (ukf.from_sensor_frame(cen, (sn.lidar_offset, 0, 0)) if len(cen)
                           else cen)
                 j, d = _nearest(base_c, gt[k])

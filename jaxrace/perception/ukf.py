@@ -102,6 +102,7 @@ __all__ = [
     "predict_measurement",
     "process_noise",
     "rl_transition",
+    "route_arrays",
     "route_at",
     "route_heading",
     "route_in_frame",
@@ -349,14 +350,21 @@ def make_route(xy, length=None, xp=np) -> Route:
     L = float(seg.sum()) if length is None else float(length)
     if not (math.isfinite(L) and L > 0):
         raise RouteError(f"route length must be finite and > 0, got {length!r}")
-    d = np.roll(xy, -1, axis=0) - np.roll(xy, 1, axis=0)
-    tan = d / np.hypot(*d.T)[:, None]
-    head = np.arctan2(tan[:, 1], tan[:, 0])
-    kappa = np.asarray(wrap_angle(np.roll(head, -1) - np.roll(head, 1))) / (2.0 * L / len(xy))
-    dpsi = np.asarray(wrap_angle(np.roll(head, -1) - head))
-    psi = np.concatenate([[0.0], np.cumsum(dpsi[:-1])])
-    return Route(xp.asarray(xy), xp.asarray(tan), xp.asarray(kappa), xp.asarray(L),
-                 xp.asarray(psi), xp.asarray(float(np.sum(dpsi))))
+    return Route(*(xp.asarray(v) for v in route_arrays(xy, np.float64(L), np)))
+
+
+def route_arrays(xy, length, xp=np) -> Route:
+    """:class:`Route` of a closed line ``xy`` (M, 2) [m] evenly spaced in arc length, of lap
+    length ``length`` [m], with no checks (jittable; :func:`make_route` checks and calls it):
+    e.g. the env's raceline of the current track inside a step."""
+    M = xy.shape[0]
+    d = xp.roll(xy, -1, axis=0) - xp.roll(xy, 1, axis=0)
+    tan = d / xp.hypot(d[:, 0], d[:, 1])[:, None]
+    head = xp.arctan2(tan[:, 1], tan[:, 0])
+    kappa = wrap_angle(xp.roll(head, -1) - xp.roll(head, 1)) / (2.0 * length / M)
+    dpsi = wrap_angle(xp.roll(head, -1) - head)
+    psi = xp.concatenate([xp.zeros(1, dtype=dpsi.dtype), xp.cumsum(dpsi[:-1])])
+    return Route(xy, tan, kappa, length + 0.0 * dpsi[0], psi, xp.sum(dpsi))
 
 
 def route_in_frame(route: Route, pose, xp=np) -> Route:
