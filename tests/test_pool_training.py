@@ -130,3 +130,22 @@ def test_safe_offset_pulls_the_line_off_the_walls():
     assert np.all(np.maximum(left, -right) > 0)  # one side has room (the track is 2.2 m wide)
     assert np.all(np.asarray(safe_offset(st, ts, jnp.float32(3.0))) == 0.0)  # in the wall
     assert OFFSET_CLEARANCE > 0
+
+
+def test_gpu_preset_is_the_pool_run_scaled_up_and_trains_small_on_cpu():
+    """The gpu preset is pool training (generated tracks, randomisation, varied opponents) with
+    thousands of envs; with its sizes shrunk it runs here: one update, finite, 2 of 3 tracks."""
+    from jaxrace.train.ppo import PPO
+
+    gpu, pool = Config.preset("gpu"), Config.preset("pool")
+    assert gpu.num_envs >= 4096 and gpu.track_pool >= pool.track_pool > 0
+    for k in ("dr_mu", "dr_mass", "dr_delay", "dr_lidar_noise", "dr_lidar_dropout",
+              "opp_ftg_prob", "opp_offset", "opp_offset_prob", "opp_speed", "rew_collision"):
+        assert getattr(gpu, k) == getattr(pool, k), k
+    small = gpu.replace(num_envs=8, num_steps=8, num_minibatches=2, update_epochs=1,
+                        hidden=(32, 32), track=("lab_loop",), track_pool=2,
+                        track_pool_families=("lab",), tracks_per_batch=2, max_time=2.0)
+    ppo = PPO(small)
+    st, m = jax.jit(ppo.update)(jax.jit(ppo.init)(jax.random.PRNGKey(1)))
+    assert all(np.isfinite(float(m[k])) for k in ("loss", "grad_norm", "entropy"))
+    assert ppo.num_active == 2 and int(st.update) == 1
