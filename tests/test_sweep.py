@@ -99,7 +99,8 @@ def _sweep(out, *extra):
 
 @pytest.mark.skipif(os.environ.get("CI") == "true",
                     reason="the resumed sweep subprocess hung (device_get after its first chunk) "
-                           "in 2 of 4 full xdist runs; under investigation, run it by hand")
+                           "in 2 of 4 full xdist runs, then not in 12 runs under load "
+                           "(docs/decisions.md); run by hand until it is understood")
 def test_sweep_script_interrupted_and_resumed(tmp_path):
     """A 2x2 sweep stopped after its first batch of two runs resumes and trains the other two;
     every run is a run folder the trainer can resume; results, ranking and plots at the end."""
