@@ -6,10 +6,12 @@ the scan; compile time is measured apart. The last line printed is one JSON obje
 Modes: "obs" (the 108 observed beams), "full" (all 1080), both with the fixed-budget JAX
 marcher; "obs_native", "full_native" the same with the native CPU LiDAR kernel; and the baseline
 "obs_plain16" (16 plain steps per beam, the obs mode's budget
-before it marched to convergence: faster, but reads long grazing beams short).
+before it marched to convergence: faster, but reads long grazing beams short); "estimated" the
+full mode with every car's opponent estimator stepped inside the env
+(EnvConfig(opponent_state="estimated")).
 
     python scripts/bench_env.py --json [--track default] [--sizes 1,64,1024,4096]
-        [--modes obs,full,obs_plain16]
+        [--modes obs,full,obs_plain16,estimated]
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from jaxrace.tracks.registry import load_trackset
 
 BASELINES = {"obs_plain16": ("obs", {"lidar_iterations": 16, "lidar_refine_iterations": 0}),
              "obs_native": ("obs", {"lidar_backend": "native"}),
-             "full_native": ("full", {"lidar_backend": "native"})}
+             "full_native": ("full", {"lidar_backend": "native"}),
+             "estimated": ("full", {"opponent_state": "estimated"})}
 
 
 def bench(mode: str, n: int, ts, min_time: float, iterations: int | None):

@@ -16,6 +16,11 @@ resets that env and returns the first observation of the new episode with reward
 info["valid"] = False (trainers drop that transition). Each step therefore ray-casts once, not
 twice as same-step auto-reset would. Per-car flags: info["terminated"] (this car crashed: no
 bootstrap) and info["truncated"] (the episode ended otherwise: bootstrap from final_obs).
+
+Opponent slots: from the simulator's true states (EnvConfig(opponent_state="true"), the default)
+or, with "estimated", from each car's opponent estimator (`jaxrace.env.estimated`, the car's
+own code over jax.numpy) run on its full scan after every step and at reset, with the "no
+opponent" zeros while its track is not trustworthy; info["opp_estimate"] holds the estimates.
 """
 
 from __future__ import annotations
@@ -28,9 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxrace.env import estimated
 from jaxrace.geometry import wrap_angle
 from jaxrace.observation import layout as OL
 from jaxrace.observation.builder import build_observation, line_heading_at, line_points_at, project
+from jaxrace.perception.estimator import EstimatorConfig
 from jaxrace.sim import dynamics, lidar
 from jaxrace.sim.collision import footprint_points, pairwise_collisions, wall_collision
 from jaxrace.sim.dynamics import CarState
@@ -75,6 +82,11 @@ class EnvConfig:
     # the amounts are params (EnvParams.lidar_noise_std, Randomization), but drawing zeros for
     # thousands of beams per step costs about a tenth of a step on CPU
     sensor_noise: bool = False
+    # the observation's opponent slots: "true" (the simulator's state) or "estimated" (the
+    # car's opponent estimator run per car on its full scan, with the camera simulated; needs
+    # scan_mode "full"); `estimator` its settings (None: EstimatorConfig(), the simulated car)
+    opponent_state: str = "true"
+    estimator: EstimatorConfig | None = None
 
     def __post_init__(self):
         if self.num_agents < 1:
@@ -85,6 +97,20 @@ class EnvConfig:
             raise ValueError(f"scan_mode must be 'obs' or 'full', got {self.scan_mode!r}")
         if self.integrator not in ("rk4", "euler"):
             raise ValueError(f"integrator must be 'rk4' or 'euler', got {self.integrator!r}")
+        if self.opponent_state not in ("true", "estimated"):
+            raise ValueError(f"opponent_state must be 'true' or 'estimated', "
+                             f"got {self.opponent_state!r}")
+        if self.opponent_state == "estimated" and self.scan_mode != "full":
+            raise ValueError("opponent_state 'estimated' runs the estimator on the full scan: "
+                             "use scan_mode='full'")
+        if self.estimator is not None and not isinstance(self.estimator, EstimatorConfig):
+            raise ValueError(f"estimator must be an EstimatorConfig or None, "
+                             f"got {type(self.estimator).__name__}")
+
+    @property
+    def estimator_config(self) -> EstimatorConfig:
+        """The estimator's settings (opponent_state "estimated")."""
+        return EstimatorConfig() if self.estimator is None else self.estimator
 
     @property
     def lidar_spec(self) -> lidar.LidarSpec:
@@ -170,6 +196,8 @@ class EnvState:
     done: jax.Array  # () bool: the last step ended the episode (reset on the next call)
     ep_return: jax.Array  # (A,)
     last_obs: jax.Array  # (A, 162)
+    # opponent_state "estimated": each car's opponent estimator and race-gap tracking
+    opp_track: estimated.OpponentTrack | None = None
 
 
 class RaceEnv:
@@ -261,7 +289,7 @@ class RaceEnv:
     def reset(self, key: jax.Array, params: EnvParams):
         """Start a new episode: (obs (A, 162), state)."""
         state = self.reset_state(key, params)
-        obs, _ = self.observe(jax.random.fold_in(key, 7), state, params)
+        obs, _, state, _ = self._observe(jax.random.fold_in(key, 7), state, params)
         return obs, state.replace(last_obs=obs)
 
     def reset_state(self, key, params: EnvParams) -> EnvState:
@@ -309,6 +337,8 @@ class RaceEnv:
             odom_noise=odom, time=jnp.zeros((), f), steps=jnp.zeros((), jnp.int32),
             done=jnp.zeros((), bool), ep_return=jnp.zeros((a,), f),
             last_obs=jnp.zeros((a, OL.OBS_SIZE), f),
+            opp_track=(estimated.init_track(a, self.config.estimator_config)
+                       if self.config.opponent_state == "estimated" else None),
         )
 
     def _randomize(self, key, params: EnvParams):
@@ -355,8 +385,8 @@ class RaceEnv:
         speed = params.speed_min + 0.5 * (safe[:, 1] + 1.0) * (params.speed_max - params.speed_min)
         return jnp.stack([steer, speed], -1), bad.any(-1).sum()
 
-    def observe(self, key, state: EnvState, params: EnvParams):
-        """(obs (A, 162), scans (A, B)) of all cars, each seeing the others' boxes."""
+    def _sense(self, key, state: EnvState, params: EnvParams):
+        """(scans (A, B), observed beams (A, 108), measured ego body velocity (A, 3))."""
         cfg = self.config
         a = self.num_agents
         ts = params.tracks
@@ -384,20 +414,89 @@ class RaceEnv:
         noisy_vel = body_vel
         if noisy:
             noisy_vel = body_vel + state.odom_noise * jax.random.normal(k_odom, body_vel.shape)
+        return scans, obs_scan, noisy_vel
+
+    def _build(self, state: EnvState, obs_scan, ego_vel, opp_pose, opp_vel, present, s_opp,
+               gap, params: EnvParams):
+        """(A, 162) observations from each car's view of its opponent (leaves (A, ...))."""
+        ts = params.tracks
         line = ts.line_xy[state.track_id]
         length = ts.length[state.track_id]
-        opp = self._nearest_other(pose) if a > 1 else jnp.zeros((a,), jnp.int32)
-        present = jnp.float32(a > 1)
-        gaps = self._gaps(state.race_pos)
+        pose = state.cars.pose
 
         def one_obs(i):
-            j = opp[i]
             return build_observation(
-                jnp, obs_scan[i], pose[i], noisy_vel[i], pose[j], body_vel[j], present, line,
-                length, state.s[i], state.lat[i], state.s[j], gaps[i], state.prev_action[i])
+                jnp, obs_scan[i], pose[i], ego_vel[i], opp_pose[i], opp_vel[i], present[i],
+                line, length, state.s[i], state.lat[i], s_opp[i], gap[i], state.prev_action[i])
 
-        obs = jax.vmap(one_obs)(jnp.arange(a))
+        return jax.vmap(one_obs)(jnp.arange(self.num_agents))
+
+    def observe(self, key, state: EnvState, params: EnvParams):
+        """(obs (A, 162), scans (A, B)) of all cars, each seeing the others' boxes; the
+        opponent slots from the true states (see `_observe` for the estimated ones)."""
+        a = self.num_agents
+        pose = state.cars.pose
+        scans, obs_scan, noisy_vel = self._sense(key, state, params)
+        opp = self._nearest_other(pose) if a > 1 else jnp.zeros((a,), jnp.int32)
+        present = jnp.broadcast_to(jnp.float32(a > 1), (a,))
+        obs = self._build(state, obs_scan, noisy_vel, pose[opp],
+                          state.cars.body_velocity[opp], present, state.s[opp],
+                          self._gaps(state.race_pos), params)
         return obs, scans
+
+    def _observe(self, key, state: EnvState, params: EnvParams):
+        """`observe`, or with opponent_state "estimated" each car's estimator stepped on its
+        scan at state.time: (obs, scans, state with the new estimator states, the estimate
+        {"pose", "vel", "ok"} or None)."""
+        if self.config.opponent_state != "estimated":
+            obs, scans = self.observe(key, state, params)
+            return obs, scans, state, None
+        obs, scans, track, (pw, vb, ok) = self.observe_estimated(key, state, params)
+        return obs, scans, state.replace(opp_track=track), {"pose": pw, "vel": vb, "ok": ok}
+
+    def observe_estimated(self, key, state: EnvState, params: EnvParams):
+        """Observations whose opponent slots come from each car's opponent estimator, as the
+        car builds them (`jaxrace.car.ObservationBuilder` on the estimator's output, with the
+        "no opponent" zeros while the track is not trustworthy).
+
+        Every car's estimator (state.opp_track) steps once at state.time on the car's full
+        scan, measured ego velocity and pose, the camera simulated from the nearest other
+        car's true pose; its noise is drawn from `key`. The estimated opponent is projected
+        on the raceline over all points (the car's builder searches a window around the last
+        projection), and the race gap is unwrapped over time from those projections like
+        the car's. Returns (obs (A, 162), scans (A, B), the new OpponentTrack, (pose_w (A, 3),
+        vel_b (A, 3), ok (A,)))."""
+        cfg = self.config
+        ecfg = cfg.estimator_config
+        a = self.num_agents
+        pose = state.cars.pose
+        scans, obs_scan, noisy_vel = self._sense(key, state, params)
+        opp = self._nearest_other(pose) if a > 1 else jnp.zeros((a,), jnp.int32)
+        ts = params.tracks
+        route = estimated.track_route(ts, state.track_id) if ecfg.uses_route else None
+        keys = jax.random.split(jax.random.fold_in(key, 13), a)
+        tr = state.opp_track
+        t = state.time
+
+        def one(es, scan, p, v, o, k):
+            return estimated.step(es, t, scan, p, v, o, k, ecfg, route, opp_ok=a > 1)
+
+        est, pw, vb, ok = jax.vmap(one)(tr.est, scans, pose, noisy_vel, pose[opp], keys)
+        ok = ok & (a > 1)
+        line = ts.line_xy[state.track_id]
+        length = ts.length[state.track_id]
+        s_est, _, _ = project(jnp, line, length, pw[:, :2])
+
+        def wrap(d):
+            return (d + 0.5 * length) % length - 0.5 * length
+
+        gap = jnp.where(tr.seen, tr.gap + wrap(s_est - tr.s_opp) - wrap(state.s - tr.s_ego),
+                        wrap(s_est - state.s))
+        gap = jnp.where(ok, gap, 0.0)
+        track = estimated.OpponentTrack(est, gap, jnp.where(ok, s_est, tr.s_opp), state.s, ok)
+        obs = self._build(state, obs_scan, noisy_vel, pw, vb, ok.astype(jnp.float32), s_est, gap,
+                          params)
+        return obs, scans, track, (pw, vb, ok)
 
     # ------------------------------------------------------------------ step
 
@@ -410,7 +509,7 @@ class RaceEnv:
         stepped, rewards, terms, info = self.step_env(state, actions, params)
         was_done = state.done
         new = jax.tree.map(lambda r, s: jnp.where(was_done, r, s), fresh, stepped)
-        obs, scans = self.observe(k_obs, new, params)
+        obs, scans, new, est = self._observe(k_obs, new, params)
         rewards = jnp.where(was_done, 0.0, rewards)
         ep_return = new.ep_return + rewards
         done = jnp.where(was_done, False, stepped.done)
@@ -436,6 +535,8 @@ class RaceEnv:
         )
         if self.config.scan_mode == "full":
             info["scan"] = scans
+        if est is not None:  # each car's estimate of its opponent (world pose, body velocity)
+            info["opp_estimate"] = est
         return obs, new, rewards, done, info
 
     def step_env(self, state: EnvState, actions, params: EnvParams):
