@@ -142,10 +142,10 @@ def test_band_definitions_on_hand_made_rows():
     with pytest.raises(ValueError, match="none of the bands"):
         E.band_of(-1.0)
 
-    def row(track, width, trained, eps, success, coll):
+    def row(track, width, trained, eps, success, coll, ratio=None):
         return dict(track=track, label="policy", opponent="pure_pursuit:1.5", width_m=width,
                     length_m=50.0, trained=trained, episodes=eps, overtake_success=success,
-                    collision_rate=coll, solo_lap_ratio=None)
+                    collision_rate=coll, solo_lap_ratio=ratio, solo_collision_rate=0.0)
 
     rows = [row("a", 1.0, False, 10, 1.0, 0.0), row("b", 1.1, False, 30, 0.5, 0.2),
             row("c", 1.0, True, 20, 0.9, 0.1), row("d", 1.5, False, 10, 0.0, 1.0),
@@ -158,6 +158,11 @@ def test_band_definitions_on_hand_made_rows():
     assert narrow_held["overtake_success"] == pytest.approx((10 * 1.0 + 30 * 0.5) / 40)
     assert narrow_held["collision_rate"] == pytest.approx(30 * 0.2 / 40)
     assert "width_m" not in narrow_held and narrow_held["solo_lap_ratio"] is None
+    assert narrow_held["solo_lap_missing_tracks"] == 2
+    # a track without a flying lap is counted, not averaged away
+    mixed = E.pool_rows([row("a", 1.0, False, 10, 1.0, 0.0, 1.05), row("b", 1.1, False, 30,
+                                                                         0.5, 0.2)])
+    assert mixed["solo_lap_ratio"] == pytest.approx(1.05) and mixed["solo_lap_missing_tracks"] == 1
     by_len = E.band_summary(rows, E.LENGTH_BANDS, "length_m")
     assert [(g["band"], g["trained"], g["episodes"]) for g in by_len] == [
         ("30-100 m", True, 60), ("30-100 m", False, 50)]

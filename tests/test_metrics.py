@@ -138,6 +138,10 @@ def test_laps_references_and_traffic_loss():
     assert race["race_lap_time_s"] == pytest.approx(2.5)
     row = M.with_references(race, solo, {"lap_time_s": 1.2})
     assert row["solo_lap_ratio"] == pytest.approx(1.5 / 1.2)
+    assert row["solo_flying_lap_rate"] == 1.0
+    slow = M.summarize_solo(batch(episode(line(0, 5), line(3, 6), laps_at=(40,))))
+    assert slow["flying_lap_rate"] == 0.0 and slow["lap_time_s"] is None
+    assert M.with_references(race, slow, {"lap_time_s": 1.2})["solo_lap_ratio"] is None
     assert row["time_lost_to_traffic_s"] == pytest.approx(0.5)  # 2.5 - 2.0, both standing starts
     assert M.with_references(race, None, None)["solo_lap_ratio"] is None
 

@@ -49,13 +49,14 @@ from jaxrace.eval import evaluate as E
 from jaxrace.eval import metrics as M
 
 HEADLINE = ("overtake_success", "collision_rate", "episodes", "solo_lap_time_s",
-            "solo_lap_ratio", "race_lap_time_s", "time_lost_to_traffic_s",
+            "solo_lap_ratio", "solo_flying_lap_rate", "race_lap_time_s", "time_lost_to_traffic_s",
             "opponent_solo_crash_rate", "time_to_overtake_s", "reference_lap_time_s",
             "solo_start_lap_time_s", "wall_collision_rate", "car_collision_rate", "laps",
             "max_time_s", "nonfinite_actions_ego", "nonfinite_actions_opponent",
             "nonfinite_actions_flag")
 BAND_KEYS = ("label", "opponent", "band", "trained", "tracks", "episodes", "overtake_success",
-             "collision_rate", "wall_collision_rate", "car_collision_rate", "solo_lap_ratio")
+             "collision_rate", "wall_collision_rate", "car_collision_rate", "solo_lap_ratio",
+             "solo_lap_missing_tracks")
 TABLE_COLS = (("driver", "label", "{}"), ("success", "overtake_success", "{:.2f}"),
               ("coll", "collision_rate", "{:.2f}"), ("wall", "wall_collision_rate", "{:.2f}"),
               ("car", "car_collision_rate", "{:.2f}"),
@@ -63,6 +64,7 @@ TABLE_COLS = (("driver", "label", "{}"), ("success", "overtake_success", "{:.2f}
               ("t_ot s", "time_to_overtake_s", "{:.1f}"), ("laps", "laps", "{:.2f}"),
               ("race lap s", "race_lap_time_s", "{:.2f}"),
               ("solo lap s", "solo_lap_time_s", "{:.2f}"),
+              ("solo fly", "solo_flying_lap_rate", "{:.2f}"),
               ("ref lap s", "reference_lap_time_s", "{:.2f}"),
               ("solo/ref", "solo_lap_ratio", "{:.3f}"),
               ("lost s", "time_lost_to_traffic_s", "{:.2f}"),
@@ -159,6 +161,7 @@ def band_table(bands) -> str:
     cols += [c for c in TABLE_COLS if c[1] in (
         "label", "overtake_success", "collision_rate", "wall_collision_rate",
         "car_collision_rate", "solo_lap_ratio", "episodes")]
+    cols.insert(-1, ("no solo lap", "solo_lap_missing_tracks", "{}"))
     rows = [dict(b, trained="yes" if b["trained"] else "held-out") for b in bands]
     out = ["| " + " | ".join(c[0] for c in cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:

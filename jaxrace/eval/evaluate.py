@@ -135,7 +135,7 @@ def eval_env(tracks, config: Config | None = None, *, num_agents: int = 2,
     if not (mt > 0 and math.isfinite(mt)):
         raise ValueError(f"max_time must be > 0 s, got {mt}")
     env = RaceEnv(env_config(cfg, num_agents=num_agents, scan_mode=scan_mode,
-                             sensor_noise=sensor_noise))
+                             sensor_noise=sensor_noise, opponent_state="true"))
     kw = dict(env_param_kwargs(cfg), max_time=mt, start_gap=g, start_swap_prob=0.0)
     kw.update(overrides)
     return env, env.default_params(tracks, **kw)
@@ -444,7 +444,7 @@ def evaluate_track(tracks, track_data, ego: Driver, opp: Driver | None,
 def pool_rows(rows: Sequence[dict]) -> dict:
     """Pooled metrics of per-track rows: episode-weighted means (over the rows that have the
     value), summed counts; solo_lap_ratio is the mean of the per-track ratios (each against its
-    own reference). The row labels (ROW_LABELS: track, opponent, label, what the track is) are
+    own reference) and solo_lap_missing_tracks the rows with solo episodes but no flying lap. The row labels (ROW_LABELS: track, opponent, label, what the track is) are
     dropped."""
     rows = [{k: v for k, v in r.items() if k not in ROW_LABELS} for r in rows]
     out: dict[str, Any] = {}
@@ -461,6 +461,9 @@ def pool_rows(rows: Sequence[dict]) -> dict:
             out[k] = sum(wi * v for wi, v in num) / sum(wi for wi, _ in num) if num else None
     ratios = [r["solo_lap_ratio"] for r in rows if r.get("solo_lap_ratio") is not None]
     out["solo_lap_ratio"] = float(np.mean(ratios)) if ratios else None
+    # tracks with solo episodes but no flying lap: not in the ratio's mean, so counted here
+    out["solo_lap_missing_tracks"] = sum(1 for r in rows if r.get("solo_lap_ratio") is None
+                                         and r.get("solo_collision_rate") is not None)
     return out
 
 

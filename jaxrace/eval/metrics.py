@@ -25,6 +25,8 @@ are the env's unwrapped `race_pos` (m), so a lead is never wrapped to +-L/2.
 | solo_lap_ratio | solo_lap_time_s / reference_lap_time_s (per track, each with its own reference) |
 | time_lost_to_traffic_s | race_lap_time_s - solo_start_lap_time_s: both first laps from the same standing start, with and without the opponent |
 | solo_collision_rate | fraction of solo episodes where the policy crashed |
+| solo_flying_lap_rate | fraction of solo episodes that completed the flying (second) lap within the solo horizon; solo_lap_time_s is over these only |
+| solo_lap_missing_tracks | (pooled rows) tracks whose solo episodes never completed a flying lap: they have no solo_lap_ratio, which is the mean over the others, and count as a miss of any lap-time target |
 | lateral_dev_m | mean abs lateral error of the ego to the raceline (m) |
 | steer_rate_rad_s | mean abs change of the ego's steering command per second (rad/s) |
 | mean_speed_m_s | mean ego speed (m/s) |
@@ -60,7 +62,8 @@ METRIC_KEYS = ("episodes", "overtake_success", "overtake_rate", "time_to_overtak
                "lateral_dev_m", "steer_rate_rad_s", "mean_speed_m_s", "nonfinite_actions_ego",
                "nonfinite_actions_opponent", "nonfinite_actions_flag")
 REFERENCE_KEYS = ("solo_lap_time_s", "solo_start_lap_time_s", "reference_lap_time_s",
-                  "solo_lap_ratio", "time_lost_to_traffic_s", "solo_collision_rate")
+                  "solo_lap_ratio", "time_lost_to_traffic_s", "solo_collision_rate",
+                  "solo_flying_lap_rate")
 
 # rankable metrics: +1 bigger is better, -1 smaller is better
 RANK_METRICS = {"overtake_success": 1, "overtake_rate": 1, "collision_rate": -1,
@@ -229,6 +232,7 @@ def with_references(row: dict, solo: dict | None, reference: dict | None) -> dic
     out["solo_lap_time_s"] = s.get("lap_time_s")
     out["solo_start_lap_time_s"] = s.get("start_lap_time_s")
     out["solo_collision_rate"] = s.get("collision_rate")
+    out["solo_flying_lap_rate"] = s.get("flying_lap_rate")
     out["reference_lap_time_s"] = ref
     out["solo_lap_ratio"] = (s["lap_time_s"] / ref) if (s.get("lap_time_s") and ref) else None
     race, start = out.get("race_lap_time_s"), s.get("start_lap_time_s")
