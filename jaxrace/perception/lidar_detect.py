@@ -74,7 +74,7 @@ class DetectorParams:
     size_tol: float = 0.12         # allowed excess of the visible extent over the car size [m]
     min_extent: float = 0.08       # clusters whose longest visible side is shorter are dropped [m]
     max_missing: int | None = None  # more consecutive no-return beams always break a cluster
-    max_clusters: int = 16         # candidate clusters fitted per scan (the nearest ones)
+    max_clusters: int = 8          # candidate clusters fitted per scan (the nearest ones)
     max_points: int = 128          # points per fitted cluster (larger ones evenly subsampled)
 
     def __post_init__(self):
