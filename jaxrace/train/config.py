@@ -58,6 +58,9 @@ class Config:
     start_gap: tuple[float, float] = (1.0, 10.0)  # m, range of the second car's head start
     start_swap_prob: float = 0.5  # chance the cars swap start slots (self-play / pool envs)
     pursuit_swap_prob: float = 0.0  # the same in scripted-opponent envs (0: learner starts behind)
+    # the observation's opponent slots: "true" states, or "estimated" by each car's opponent
+    # estimator in the env (the car's own code; trains on the full 1080-beam scan, slower)
+    opponent_state: str = "true"
     # reward weights (see jaxrace.env.RewardWeights); sweepable through HyperParams
     rew_velocity: float = _DEFAULT_REWARDS.velocity
     rew_progress: float = _DEFAULT_REWARDS.progress
@@ -213,6 +216,8 @@ class Config:
             err(f"track must be a non-empty tuple of names/paths, got {self.track!r}")
         if not self.hidden or not all(isinstance(h, int) and h >= 1 for h in self.hidden):
             err(f"hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
+        if self.opponent_state not in ("true", "estimated"):
+            err(f"opponent_state must be 'true' or 'estimated', got {self.opponent_state!r}")
         if self.activation not in _ACTIVATIONS:
             err(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
         if self.action_dist not in _ACTION_DISTS:

@@ -117,11 +117,14 @@ def make_act(cfg: Config):
 
 
 def env_config(cfg: Config, **static) -> EnvConfig:
-    """The EnvConfig a policy of `cfg` trains in (cars, sub-steps, LiDAR budget); `static`
-    overrides or adds EnvConfig fields (e.g. num_agents=1, scan_mode="full")."""
+    """The EnvConfig a policy of `cfg` trains in (cars, sub-steps, LiDAR budget, opponent
+    state: "estimated" runs the full scan); `static` overrides or adds EnvConfig fields (e.g.
+    num_agents=1, scan_mode="full", opponent_state="true")."""
     kw = dict(num_agents=cfg.num_agents, substeps=cfg.substeps,
               lidar_iterations=cfg.lidar_iterations,
               lidar_refine_iterations=cfg.lidar_refine_iterations)
+    if cfg.opponent_state == "estimated":
+        kw.update(opponent_state="estimated", scan_mode="full")
     kw.update(static)
     return EnvConfig(**kw)
 
