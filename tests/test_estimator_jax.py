@@ -21,7 +21,7 @@ R_IN, R_OUT, R_LINE = 4.9, 7.1, 6.0  # ring walls and raceline [m]
 DT = 0.05
 STEPS = 80
 SENSORS = SIM_SENSORS.replace(lidar_rate=4.0, camera_rate=5.0)  # many events in 4 s
-PARITY_TOL = 1e-7  # float64, numpy vs XLA: ulp-level differences of the transcendentals
+PARITY_TOL = 1e-10  # float64, numpy vs XLA [m, m/s, rad] (measured 2e-15 / 4e-15)
 F32_TOL = 1e-4  # float32 (the env's) vs float64 numpy [m, rad] (measured 1.3e-6 / 2.7e-6)
 
 
