@@ -80,3 +80,28 @@ def to_world(xy_local, pose, xp=None):
     c, s = xp.cos(pose[..., 2]), xp.sin(pose[..., 2])
     lx, ly = xy_local[..., 0], xy_local[..., 1]
     return xp.stack([pose[..., 0] + c * lx - s * ly, pose[..., 1] + s * lx + c * ly], axis=-1)
+
+
+def ray_box(origin, direction, centre, heading, length, width, xp=None):
+    """Slab test of rays ``origin + t direction`` (..., 2) [m, unit vectors] against oriented
+    boxes (a car's footprint: ``centre`` (..., 2) [m], unit ``heading`` (..., 2) = [cos ψ,
+    sin ψ], ``length`` along it and ``width`` across [m]); all broadcast. Returns ``(t_near,
+    t_far)`` (...) [m]: the ray hits where ``t_near <= t_far`` and ``t_far >= 0``, entering at
+    ``t_near`` (negative: the origin is inside). The one ray / footprint test of the LiDAR
+    simulation, the camera model and the tracker's camera prediction."""
+    xp = _xp(xp, origin, direction, centre, heading)
+    c, s = heading[..., 0], heading[..., 1]
+    px = origin[..., 0] - centre[..., 0]
+    py = origin[..., 1] - centre[..., 1]
+    lx, ly = c * px + s * py, -s * px + c * py
+    ux = c * direction[..., 0] + s * direction[..., 1]
+    uy = -s * direction[..., 0] + c * direction[..., 1]
+    hl, hw = 0.5 * length, 0.5 * width
+    tiny = 1e-9  # a ray parallel to a side: +-1e9 inverse, so it misses or spans that slab
+    inv_x = 1.0 / xp.where(xp.abs(ux) < tiny, xp.where(ux < 0, -tiny, tiny), ux)
+    inv_y = 1.0 / xp.where(xp.abs(uy) < tiny, xp.where(uy < 0, -tiny, tiny), uy)
+    tx1, tx2 = (-hl - lx) * inv_x, (hl - lx) * inv_x
+    ty1, ty2 = (-hw - ly) * inv_y, (hw - ly) * inv_y
+    t_near = xp.maximum(xp.minimum(tx1, tx2), xp.minimum(ty1, ty2))
+    t_far = xp.minimum(xp.maximum(tx1, tx2), xp.maximum(ty1, ty2))
+    return t_near, t_far

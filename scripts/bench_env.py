@@ -8,7 +8,7 @@ marcher; "obs_native", "full_native" the same with the native CPU LiDAR kernel; 
 "obs_plain16" (16 plain steps per beam, the obs mode's budget
 before it marched to convergence: faster, but reads long grazing beams short); "estimated" the
 full mode with every car's opponent estimator stepped inside the env
-(EnvConfig(opponent_state="estimated")).
+(EnvConfig(opponent_state="estimated")), "estimated_native" the same on the native kernel.
 
     python scripts/bench_env.py --json [--track default] [--sizes 1,64,1024,4096]
         [--modes obs,full,obs_plain16,estimated]
@@ -29,7 +29,8 @@ from jaxrace.tracks.registry import load_trackset
 BASELINES = {"obs_plain16": ("obs", {"lidar_iterations": 16, "lidar_refine_iterations": 0}),
              "obs_native": ("obs", {"lidar_backend": "native"}),
              "full_native": ("full", {"lidar_backend": "native"}),
-             "estimated": ("full", {"opponent_state": "estimated"})}
+             "estimated": ("full", {"opponent_state": "estimated"}),
+             "estimated_native": ("full", {"opponent_state": "estimated", "lidar_backend": "native"})}
 
 
 def bench(mode: str, n: int, ts, min_time: float, iterations: int | None):

@@ -140,3 +140,27 @@ def test_auto_backend_falls_back_to_jax_when_unavailable(monkeypatch):
     assert lidar.resolve_backend(lidar.LidarSpec(backend="auto")) == "jax"
     with pytest.raises(RuntimeError, match="native marcher is unavailable"):
         lidar.resolve_backend(lidar.LidarSpec(backend="native"))
+
+
+def test_ray_box_is_the_one_slab_test_for_lidar_camera_and_tracker():
+    """geometry.ray_box on hand-made cases (numpy): entry / exit along a ray, a ray parallel to
+    a side outside the box misses, an origin inside enters behind it; the camera's depth and
+    the tracker's predicted depth read the same near face."""
+    from jaxrace.geometry import ray_box
+    from jaxrace.perception import camera, ukf
+
+    h = np.array([1.0, 0.0])
+    tn, tf = ray_box(np.array([0.0, 0.0]), np.array([1.0, 0.0]), np.array([3.0, 0.0]), h, 0.5, 0.3)
+    assert np.isclose(tn, 2.75) and np.isclose(tf, 3.25)
+    tn, tf = ray_box(np.array([0.0, 1.0]), np.array([1.0, 0.0]), np.array([3.0, 0.0]), h, 0.5, 0.3)
+    assert not (tn <= tf and tf >= 0)  # parallel to the long sides, 1 m off: a miss
+    tn, tf = ray_box(np.array([3.0, 0.0]), np.array([0.0, 1.0]), np.array([3.0, 0.0]), h, 0.5, 0.3)
+    assert tn < 0 and np.isclose(tf, 0.15)
+    # opponent 2 m ahead, heading across the ray: its near face is at 2 - width / 2
+    p = camera.CameraParams()
+    pose = np.array([2.0, 0.0, np.pi / 2])
+    assert p.mount[:2] == (0.0, 0.0) and p.mount[3] == 0.0
+    assert np.isclose(camera.depth_along_ray(pose, 0.0, p), 2.0 - p.car_width / 2)
+    sig = np.array([[2.0, 0.0, 0.0, 1.0]])
+    _, depth, moving = ukf.box_bearing_depth(sig, (0.0, 0.0, 0.0), p.car_length, p.car_width)
+    assert moving[0] and np.isclose(depth[0], 2.0 - p.car_width / 2)

@@ -101,6 +101,12 @@ def test_config_validation_errors():
         Config(num_agents=1, pursuit_frac=0.5)
     with pytest.raises(ConfigError, match="lidar_refine_iterations"):
         Config(lidar_refine_iterations=-1)
+    with pytest.raises(ConfigError, match="lidar_backend must be one of jax, native, auto"):
+        Config(lidar_backend="cuda")
+    from jaxrace.train.policy import env_config
+
+    assert env_config(Config(lidar_backend="auto")).lidar_backend == "auto"
+    assert env_config(Config()).lidar_backend == "jax"
 
 
 def test_lidar_budget_default_and_old_configs():
@@ -108,10 +114,11 @@ def test_lidar_budget_default_and_old_configs():
     budget existed loads with the plain budget it was trained with."""
     c = Config()
     assert (c.lidar_iterations, c.lidar_refine_iterations) == (12, 36)
-    old = {k: v for k, v in Config().to_dict().items() if k != "lidar_refine_iterations"}
+    old = {k: v for k, v in Config().to_dict().items()
+           if k not in ("lidar_refine_iterations", "lidar_backend")}
     old["lidar_iterations"] = 24
     c2 = Config.from_dict(old)
-    assert (c2.lidar_iterations, c2.lidar_refine_iterations) == (24, 0)
+    assert (c2.lidar_iterations, c2.lidar_refine_iterations, c2.lidar_backend) == (24, 0, "jax")
     with pytest.raises(ConfigError, match="divisible by num_devices"):
         Config(num_envs=15, num_devices=2)
     with pytest.raises(ConfigError, match="opp_speed"):

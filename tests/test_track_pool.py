@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from jaxrace.curves import curvature, right_normals, signed_area
-from jaxrace.tracks.families import FAMILIES, FAMILY_LIMITS, LAB_ROOM, WIDTH_LIMITS, family_track
+from jaxrace.tracks.families import (
+    FAMILIES,
+    FAMILY_LIMITS,
+    LAB_ROOM,
+    WIDTH_LIMITS,
+    family_track,
+    width_band,
+)
 from jaxrace.tracks.generator import TrackGenError, check_track
 from jaxrace.tracks.pool import (
     HELDOUT_SEEDS,
@@ -121,6 +128,36 @@ def test_pool_is_deterministic_cached_and_loadable(tmp_path):
         assert d.length == pytest.approx(json.loads((p.parent / "track.json").read_text())["lap_length_m"], rel=0.01)
 
 
+def test_a_width_band_narrows_every_family_and_leaves_the_plain_pool_alone(tmp_path):
+    band = (0.8, 1.3)
+    for family in FAMILIES:
+        tr = family_track(family, 0, width=band)
+        tot = tr.centerline[:, 2] + tr.centerline[:, 3]
+        lo, hi = width_band(family, band)
+        assert lo - 1e-9 <= tot.min() and tot.max() <= hi + 1e-9 <= band[1] + 1e-9
+        assert tr.params["width_band"] == [lo, hi]
+        assert "width_band" not in family_track(family, 0).params  # None: the family's own track
+    assert np.array_equal(family_track("hairpin", 1, width=None).centerline,
+                          family_track("hairpin", 1).centerline)
+    with pytest.raises(TrackGenError, match="misses family 'long_straights'"):
+        width_band("long_straights", (0.8, 1.1))
+    with pytest.raises(TrackGenError, match="lower bound"):
+        width_band("blob", (1.3, 1.3))
+    # a pool in a band: its own folders and cache key, deterministic, refused where a family misses
+    a = make_pool([0, 1], ("hairpin", "lab"), out_dir=tmp_path, width=band)
+    assert [p.parent.name for p in a] == ["hairpin_w0.8-1.3_0", "lab_w0.8-1.3_1"]
+    assert cached_track(tmp_path, "hairpin", 0) is None and cached_track(tmp_path, "hairpin", 0, band) == a[0]
+    assert json.loads((a[0].parent / "track.json").read_text())["key"]["width_band"] == [0.8, 1.3]
+    with pytest.raises(TrackGenError, match="misses family"):
+        make_pool([0], ("long_straights",), out_dir=tmp_path, width=(0.8, 1.0))
+    from jaxrace.train.config import Config, ConfigError
+
+    with pytest.raises(ConfigError, match="track_pool_width"):
+        Config.preset("pool", track_pool_width=(0.8, 1.1))  # long_straights starts at 1.2 m
+    assert Config.preset("pool", track_pool_width=(0.8, 1.3)).pool_width == band
+    assert Config.preset("pool").pool_width is None
+
+
 @pytest.mark.parametrize("family", ["long_straights", "chicane"])
 def test_pool_track_has_a_clear_raceline(tmp_path, family):
     y = pool_track(family, 2, tmp_path)
@@ -142,6 +179,19 @@ def test_track_cli_pool(tmp_path, capsys):
     assert cli.main(["--pool", "2", "--family", "spiral", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("jaxrace-track: error: unknown track families")
+    band = ["--width-band", "0.8", "1.0"]
+    assert cli.main(["--pool", "1", "--family", "lab", "--out", str(out), "--no-progress", *band]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["made"] == 1 and res["yaml"][0].split("/")[-2] == "lab_w0.8-1_0"
+    assert cli.main(["--pool", "1", "--family", "long_straights", "--out", str(out), *band]) == 2
+    assert "misses family 'long_straights'" in capsys.readouterr().err
+    from jaxrace.cli import evaluate as ev
+
+    with pytest.raises(SystemExit):
+        ev.parse_args(["RUN", "--pool", "2", "--pool-width", "0.8", "1.0"])  # long_straights misses
+    assert "--pool-width: width band 0.8-1.0 m misses family" in capsys.readouterr().err
+    args = ev.parse_args(["RUN", "--pool", "2", "--pool-width", "0.8", "1.0", "--pool-families", "lab"])
+    assert args.pool_width == [0.8, 1.0]
 
 
 def test_pool_track_takes_the_next_shape_when_no_raceline_fits(tmp_path, monkeypatch):

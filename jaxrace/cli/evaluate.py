@@ -4,7 +4,7 @@
         [--track NAME|PATH ...] [--solo-episodes 32] [--max-time S] [--stochastic]
         [--opponent-state true|estimated] [--estimated-episodes 20] [--baselines]
         [--start-gap 2 8] [--seed 0] [--out DIR] [--no-pictures] [--no-progress] [--debug]
-        [--pool N [--heldout]] [--train-pool N] [--pool-families F ...] [--shipped]
+        [--pool N [--heldout]] [--train-pool N] [--pool-families F ...] [--pool-width LO HI] [--shipped]
         [--shared-tracks [DIR]]
 
 Tracks: --track (repeatable), or by default the checkpoint's training tracks; --pool N adds N
@@ -88,6 +88,8 @@ def parse_args(argv=None):
                     help="sample the policy's actions (default: deterministic mean)")
     ap.add_argument("--opponent-state", choices=("true", "estimated"), default="true")
     ap.add_argument("--estimated-episodes", type=int, default=20)
+    ap.add_argument("--lidar-backend", choices=("jax", "native", "auto"), default=None,
+                    help="LiDAR marcher of every env (default: the run's, see Config.lidar_backend)")
     ap.add_argument("--baselines", action="store_true",
                     help="also evaluate pure pursuit and follow-the-gap as ego")
     ap.add_argument("--pp-speed", type=float, default=2.5, help="m/s of the pure-pursuit ego")
@@ -109,6 +111,8 @@ def parse_args(argv=None):
                     help="add the first N tracks of the run's own training pool")
     ap.add_argument("--pool-families", nargs="+", default=None,
                     help="families of --pool tracks (default all; --train-pool: the run's)")
+    ap.add_argument("--pool-width", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="--pool tracks with every family's widths narrowed to [LO, HI] m")
     ap.add_argument("--pool-workers", type=int, default=2, help="processes making pool tracks")
     ap.add_argument("--shipped", action="store_true", help="add every shipped track")
     ap.add_argument("--shared-tracks", nargs="?", const="", default=None, metavar="DIR",
@@ -128,6 +132,17 @@ def parse_args(argv=None):
         ap.error("--pool / --train-pool must be >= 0")
     if args.heldout and not args.pool:
         ap.error("--heldout needs --pool N")
+    if args.pool_width is not None:
+        from jaxrace.tracks.families import FAMILIES, width_band
+        from jaxrace.tracks.generator import TrackGenError
+
+        if not args.pool:
+            ap.error("--pool-width needs --pool N")
+        for fam in tuple(args.pool_families or ()) or FAMILIES:
+            try:
+                width_band(fam, args.pool_width)
+            except TrackGenError as e:
+                ap.error(f"--pool-width: {e}")
     try:
         args.opp_specs = list(args.opponent or ["pure_pursuit:1.5"])
         args.opponents = [E.parse_opponent(s) for s in args.opp_specs]
@@ -190,7 +205,8 @@ def track_specs(args, policy) -> list[tuple[str, str]]:
         else:
             start = cfg.track_pool_seed if cfg is not None else 0
             seeds, src = TRAIN_SEEDS[start: start + args.pool], "pool-train"
-        specs += [(str(p), src) for p in make_pool(seeds, fams, workers=args.pool_workers)]
+        band = tuple(args.pool_width) if args.pool_width else None
+        specs += [(str(p), src) for p in make_pool(seeds, fams, workers=args.pool_workers, width=band)]
     if args.train_pool:
         if cfg is None or not cfg.track_pool:
             print("note: --train-pool: this run trained on no generated pool; skipped",
@@ -199,7 +215,8 @@ def track_specs(args, policy) -> list[tuple[str, str]]:
             n = min(args.train_pool, cfg.track_pool)
             rfams = tuple(cfg.track_pool_families) or FAMILIES
             specs += [(str(p), "pool-train")
-                      for p in make_pool(cfg.pool_seeds()[:n], rfams, workers=args.pool_workers)]
+                      for p in make_pool(cfg.pool_seeds()[:n], rfams, workers=args.pool_workers,
+                                                width=cfg.pool_width)]
     if args.shared_tracks is not None:
         yamls, folder = E.shared_track_yamls(args.shared_tracks or None)
         if not yamls:
@@ -236,6 +253,10 @@ def main(argv=None) -> int:
     t_all = time.perf_counter()
     ck = None if args.checkpoint.lower() == "none" else resolve_checkpoint(args.checkpoint)
     policy = load_policy(ck) if ck is not None else None
+    if policy is not None and args.lidar_backend is not None:  # every env of this evaluation
+        import dataclasses
+
+        policy = dataclasses.replace(policy, config=policy.config.replace(lidar_backend=args.lidar_backend))
     specs = track_specs(args, policy)
     tracks = [t for t, _ in specs]
     drivers = [E.Driver("policy")] if policy is not None else []

@@ -2,7 +2,7 @@
 
     jaxrace-track --seed S --width W --length L [--varying-width] \
         [--width-min A --width-max B] [--shape random|stadium --outer-size X Y] --out DIR [--name NAME]
-    jaxrace-track --pool N [--family blob hairpin ...] [--heldout] [--first-seed K] --out DIR [--workers 2]
+    jaxrace-track --pool N [--family blob hairpin ...] [--heldout] [--first-seed K] [--width-band LO HI] --out DIR [--workers 2]
 
 Writes DIR/NAME_map.yaml, DIR/NAME_map.png (white track on black, 0.05 m/px),
 DIR/NAME_centerline.csv (true widths), DIR/NAME_raceline.csv (minimum curvature, speed profile
@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pool", type=int, default=None, metavar="N", help="make a pool of N family tracks")
     ap.add_argument("--family", nargs="+", default=None, help="pool families (default: all)")
     ap.add_argument("--heldout", action="store_true", help="pool from the held-out seeds")
+    ap.add_argument("--width-band", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="pool: every family's widths narrowed to [LO, HI] m (its own tracks)")
     ap.add_argument("--first-seed", type=int, default=0, help="pool: index of the first seed in its range")
     ap.add_argument("--workers", type=int, default=1, help="pool: processes")
     ap.add_argument("--no-progress", action="store_true", help="pool: no progress bar")
@@ -101,9 +103,11 @@ def _pool(args) -> int:
         sel = seeds[args.first_seed: args.first_seed + args.pool]
         fams = tuple(args.family) if args.family else FAMILIES
         specs = pool_specs(sel, fams)
-        before = sum(cached_track(args.out, f, s) is not None for f, s in specs)
+        band = tuple(args.width_band) if args.width_band else None
+        before = sum(cached_track(args.out, f, s, band) is not None for f, s in specs)
         t0 = time.perf_counter()
-        paths = make_pool(sel, fams, out_dir=args.out, workers=args.workers, progress=not args.no_progress)
+        paths = make_pool(sel, fams, out_dir=args.out, workers=args.workers, progress=not args.no_progress,
+                          width=band)
         dt = time.perf_counter() - t0
     except (TrackGenError, RacelineError, ValueError) as e:
         print(f"jaxrace-track: error: {' '.join(str(e).split())}", file=sys.stderr)

@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxrace.geometry import to_local, to_world
+from jaxrace.geometry import ray_box, to_local, to_world
 from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
 __all__ = [
@@ -259,18 +259,10 @@ def _depth_along_ray(xp, pose, bearing, p: CameraParams):
     mx, my, _, myaw = p.mount
     ang = myaw + bearing
     d = xp.stack([xp.cos(ang), xp.sin(ang)])
-    ol = to_local(xp.asarray([mx, my], dtype=pose.dtype), pose, xp)  # the ray in the car frame
-    dl = to_local(d, xp.stack([0.0 * pose[2], 0.0 * pose[2], pose[2]]), xp)
-    tmin, tmax, hit = -xp.inf, xp.inf, True
-    for k, half in enumerate((p.car_length / 2, p.car_width / 2)):
-        par = xp.abs(dl[k]) < 1e-12
-        dk = xp.where(par, 1.0, dl[k])
-        t1, t2 = (-half - ol[k]) / dk, (half - ol[k]) / dk
-        tmin = xp.where(par, tmin, xp.maximum(tmin, xp.minimum(t1, t2)))
-        tmax = xp.where(par, tmax, xp.minimum(tmax, xp.maximum(t1, t2)))
-        hit = hit & ~(par & (xp.abs(ol[k]) > half))
-    hit = hit & ~(tmax < xp.maximum(tmin, 0.0))
-    return xp.where(tmin > 0, tmin, tmax), hit
+    heading = xp.stack([xp.cos(pose[2]), xp.sin(pose[2])])
+    t_near, t_far = ray_box(xp.asarray([mx, my], dtype=pose.dtype), d, pose[:2], heading,
+                            p.car_length, p.car_width, xp)
+    return xp.where(t_near > 0, t_near, t_far), (t_near <= t_far) & (t_far >= 0)
 
 
 def depth_along_ray(pose, bearing: float, p: CameraParams) -> float:

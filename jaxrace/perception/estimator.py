@@ -94,8 +94,9 @@ __all__ = [
 # trustworthy lie within 2 reported std per axis: study.calibrate_trust on calibration runs,
 # the larger of the tracks' scales (`scripts/estimate_pose.py --calibrate-trust --episodes 40
 # --seed 1000 --track default,<shared>/tracks/Spielberg/Spielberg_map.yaml`, with the
-# track-aware "rl" prediction of SIM_SETTINGS: 1.207 and 1.078).
-TRUST_STD_SCALE = 1.207
+# track-aware "rl" prediction of SIM_SETTINGS: 0.925 and 0.911; the filter's own std is a
+# little wide, so the scale is below 1).
+TRUST_STD_SCALE = 0.925
 
 
 # --------------------------------------------------------------------------- geometry

@@ -65,7 +65,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxrace.geometry import rotation, to_local, to_world, wrap_angle
+from jaxrace.geometry import ray_box, rotation, to_local, to_world, wrap_angle
 from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
 LIDAR = 0
@@ -417,19 +417,38 @@ def route_heading(route: Route, s, xp=np):
     return route.psi[i0] + f * (nxt - route.psi[i0]) + lap * route.turn
 
 
+# route_project's coarse pass: about this many evenly spread route points, then a fine pass
+# over the 2 stride + 1 points around the best (a 1024-point raceline: 128 + 17 instead of
+# 1024 distances per query; the costly part of the "rl" prediction, one query per sigma point)
+ROUTE_COARSE_POINTS = 128
+
+
 def route_project(route: Route, p, xp=np, v=None, wrong_way: float = 4.0):
     """Arc length ``s`` (...) [m] of the point of ``route`` nearest to ``p`` (..., 2) (the
     nearest point's two segments, same frame as the route). With a velocity ``v`` (..., 2),
     points whose tangent runs against it count ``wrong_way`` [m^2] farther (squared
     distance): where two legs of the line pass close (a hairpin), a car is on the leg it
-    drives along."""
+    drives along. Coarse to fine (:data:`ROUTE_COARSE_POINTS`): the nearest of every
+    stride-th point, then the nearest within a stride of it, which is the nearest point of
+    the whole line wherever no other part of the line comes within a coarse step of it."""
     M = route.xy.shape[0]
     ds = route.length / M
-    diff = p[..., None, :] - route.xy
-    cost = xp.sum(diff * diff, axis=-1)
-    if v is not None:
-        cost = cost + wrong_way * (xp.sum(v[..., None, :] * route.tangent, axis=-1) < 0)
-    i = xp.argmin(cost, axis=-1)
+
+    def nearest(xy, tangent):  # (..., K) costs of the candidate points -> argmin over K
+        diff = p[..., None, :] - xy
+        cost = xp.sum(diff * diff, axis=-1)
+        if v is not None:
+            cost = cost + wrong_way * (xp.sum(v[..., None, :] * tangent, axis=-1) < 0)
+        return xp.argmin(cost, axis=-1)
+
+    stride = M // ROUTE_COARSE_POINTS
+    if stride < 2:
+        i = nearest(route.xy, route.tangent)
+    else:  # every stride-th point, then the 2 stride + 1 points around the best of them
+        i0 = nearest(route.xy[::stride], route.tangent[::stride]) * stride
+        j = (i0[..., None] + xp.arange(-stride, stride + 1)) % M
+        k = nearest(route.xy[j], route.tangent[j])
+        i = xp.take_along_axis(j, k[..., None], axis=-1)[..., 0]
 
     def on_segment(j):
         a, b = route.xy[j % M], route.xy[(j + 1) % M]
@@ -613,19 +632,11 @@ def box_bearing_depth(sig, mount=(0.0, 0.0, 0.0), length=CAR_LENGTH, width=CAR_W
     q = to_sensor_frame(corners, mount, xp)
     tq = q[..., 1] / xp.maximum(q[..., 0], 0.05)
     b = xp.arctan(0.5 * (xp.max(tq, axis=-1) + xp.min(tq, axis=-1)))
-    # slab test of the ray from the camera at bearing b against the footprint (car frame)
+    # the ray from the camera at bearing b into the footprint
     ang = mount[2] + b
     d = xp.stack([xp.cos(ang), xp.sin(ang)], axis=-1)
-    r = xp.asarray(mount[:2], dtype=float) - p
-    tmin, tmax = -xp.inf, xp.inf
-    for axis, half in ((h, length / 2), (n, width / 2)):
-        ok = xp.sum(r * axis, axis=-1)
-        dk = xp.sum(d * axis, axis=-1)
-        dk = xp.where(xp.abs(dk) < 1e-12, 1e-12, dk)
-        t1, t2 = (-half - ok) / dk, (half - ok) / dk
-        tmin = xp.maximum(tmin, xp.minimum(t1, t2))
-        tmax = xp.minimum(tmax, xp.maximum(t1, t2))
-    return b, xp.where(tmin > 0, tmin, tmax), moving
+    t_near, t_far = ray_box(xp.asarray(mount[:2], dtype=float), d, p, h, length, width, xp)
+    return b, xp.where(t_near > 0, t_near, t_far), moving
 
 
 def h_camera(sig, mount=(0.0, 0.0, 0.0), yolo_bias=0.0, depth_offset=0.0, xp=np,

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.geometry import ray_box
 from jaxrace.tracks.registry import TrackSet
 from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
@@ -166,21 +167,8 @@ def box_ranges(origin: jax.Array, dirs: jax.Array, box_pose: jax.Array, length: 
     box_pose: [x, y, yaw] of the box centre; length along its heading, width across.
     An origin inside the box gives 0.
     """
-    c, s = jnp.cos(box_pose[2]), jnp.sin(box_pose[2])
-    px = origin[0] - box_pose[0]
-    py = origin[1] - box_pose[1]
-    lx = c * px + s * py
-    ly = -s * px + c * py
-    ux = c * dirs[:, 0] + s * dirs[:, 1]
-    uy = -s * dirs[:, 0] + c * dirs[:, 1]
-    hl, hw = 0.5 * length, 0.5 * width
-    tiny = 1e-9
-    inv_x = 1.0 / jnp.where(jnp.abs(ux) < tiny, jnp.where(ux < 0, -tiny, tiny), ux)
-    inv_y = 1.0 / jnp.where(jnp.abs(uy) < tiny, jnp.where(uy < 0, -tiny, tiny), uy)
-    tx1, tx2 = (-hl - lx) * inv_x, (hl - lx) * inv_x
-    ty1, ty2 = (-hw - ly) * inv_y, (hw - ly) * inv_y
-    t_near = jnp.maximum(jnp.minimum(tx1, tx2), jnp.minimum(ty1, ty2))
-    t_far = jnp.minimum(jnp.maximum(tx1, tx2), jnp.maximum(ty1, ty2))
+    heading = jnp.stack([jnp.cos(box_pose[2]), jnp.sin(box_pose[2])])
+    t_near, t_far = ray_box(origin, dirs, box_pose[:2], heading, length, width, jnp)
     hit = (t_near <= t_far) & (t_far >= 0.0)
     return jnp.where(hit, jnp.maximum(t_near, 0.0), jnp.inf)
 

@@ -38,7 +38,7 @@ from .generator import (
     turning_radius,
 )
 
-__all__ = ["FAMILIES", "FAMILY_LIMITS", "GENERATOR_VERSION", "LAB_ROOM", "family_track"]
+__all__ = ["FAMILIES", "FAMILY_LIMITS", "GENERATOR_VERSION", "LAB_ROOM", "family_track", "width_band"]
 
 GENERATOR_VERSION = 1  # bump when a family's recipe changes what a (family, seed) gives
 WIDTH_LIMITS = (0.8, 3.0)  # m, total track width over all families
@@ -61,13 +61,17 @@ def _min_radius(width_max: float) -> float:
     return max(1.5 * turning_radius(), 0.65 * width_max + 0.3)
 
 
-def _draw_width(rng: np.random.Generator, lo: float, hi: float, p_varying: float = 0.5):
-    """(mean width m, width range or None for a constant width)."""
+def _draw_width(rng: np.random.Generator, lo: float, hi: float, wlim=WIDTH_LIMITS, p_varying: float = 0.5):
+    """(mean width m, width range or None for a constant width): the family's range [lo, hi]
+    narrowed to wlim (a pool's width band), the varying range kept inside wlim."""
+    lo, hi = max(lo, wlim[0]), min(hi, wlim[1])
+    if lo > hi:
+        raise TrackGenError(f"this draw's width range {lo:.2f}-{hi:.2f} m is empty")
     w = float(rng.uniform(lo, hi))
     if rng.uniform() >= p_varying:
         return w, None
     span = float(rng.uniform(0.3, 0.8)) * w
-    a, b = max(WIDTH_LIMITS[0], w - 0.5 * span), min(WIDTH_LIMITS[1], w + 0.5 * span)
+    a, b = max(wlim[0], w - 0.5 * span), min(wlim[1], w + 0.5 * span)
     return w, (a, b)
 
 
@@ -76,17 +80,17 @@ def _with_widths(rng, p, width, wrange, spacing, clockwise):
     return finish_centerline(p, w_r, w_l, spacing, clockwise)
 
 
-def _blob(rng, spacing):
+def _blob(rng, spacing, wlim):
     length = float(np.exp(rng.uniform(np.log(15.0), np.log(200.0))))
-    width, wrange = _draw_width(rng, 0.8, float(np.clip(length / 40.0, 1.2, 3.0)))
+    width, wrange = _draw_width(rng, 0.8, float(np.clip(length / 40.0, 1.2, 3.0)), wlim)
     tr = generate_track(int(rng.integers(2**31)), length=length, width=width, varying_width=wrange is not None,
                         width_range=wrange, spacing=spacing, max_tries=100,
                         clockwise=bool(rng.uniform() < 0.5))
     return tr.centerline, tr.params["min_radius"], {"length_target": length}
 
 
-def _long_straights(rng, spacing):
-    width, wrange = _draw_width(rng, 1.2, 3.0)
+def _long_straights(rng, spacing, wlim):
+    width, wrange = _draw_width(rng, 1.2, 3.0, wlim)
     r_min = _min_radius(wrange[1] if wrange else width)
     k = int(rng.integers(3, 6))
     ang = (np.arange(k) + rng.uniform(-0.2, 0.2, k)) * (2 * np.pi / k)
@@ -103,8 +107,8 @@ def _long_straights(rng, spacing):
     return c, r_min, {"corners": k, "longest_straight_m": longest}
 
 
-def _hairpin(rng, spacing):
-    width, wrange = _draw_width(rng, 0.8, 2.2)
+def _hairpin(rng, spacing, wlim):
+    width, wrange = _draw_width(rng, 0.8, 2.2, wlim)
     wmax = wrange[1] if wrange else width
     r_min = _min_radius(wmax)
     clear = wmax + 2 * WALL_GAP + 0.2  # centre-to-centre distance of neighbouring legs
@@ -134,8 +138,8 @@ def _hairpin(rng, spacing):
     return c, r_min, {"hairpins": k, "hairpin_radius_m": 0.5 * g}
 
 
-def _chicane(rng, spacing):
-    width, wrange = _draw_width(rng, 0.8, 2.5)
+def _chicane(rng, spacing, wlim):
+    width, wrange = _draw_width(rng, 0.8, 2.5, wlim)
     r_min = _min_radius(wrange[1] if wrange else width)
     x, y = float(rng.uniform(20.0, 60.0)), float(rng.uniform(max(8.0, 4 * r_min), 25.0))
     r_c = float(rng.uniform(r_min, min(r_min + 4.0, 0.5 * y - 0.5)))
@@ -165,8 +169,8 @@ def _chicane(rng, spacing):
     return c, r_min, {"chicanes": jinks}
 
 
-def _lab(rng, spacing):
-    width = float(rng.uniform(0.8, 1.2))
+def _lab(rng, spacing, wlim):
+    width = float(rng.uniform(max(0.8, wlim[0]), min(1.2, wlim[1])))
     outer = (float(rng.uniform(4.8, LAB_ROOM[0])), float(rng.uniform(3.0, LAB_ROOM[1])))
     half_short = 0.5 * (min(outer) - width)
     r_min = turning_radius() * 1.02
@@ -183,20 +187,37 @@ _BUILDERS = {"blob": _blob, "long_straights": _long_straights, "hairpin": _hairp
              "lab": _lab}
 
 
+def width_band(family: str, width: tuple[float, float] | None) -> tuple[float, float]:
+    """The total-width range (m) of a family's tracks narrowed to `width` (None: the family's
+    own); raises TrackGenError where they do not overlap."""
+    (w_lo, w_hi) = FAMILY_LIMITS[family][0]
+    if width is None:
+        return w_lo, w_hi
+    lo, hi = float(width[0]), float(width[1])
+    if not lo < hi:
+        raise TrackGenError(f"width band {lo}-{hi} m: the lower bound must be below the upper")
+    if hi <= w_lo or lo >= w_hi:
+        raise TrackGenError(f"width band {lo}-{hi} m misses family {family!r} ({w_lo}-{w_hi} m)")
+    return max(lo, w_lo), min(hi, w_hi)
+
+
 def family_track(family: str, seed: int, *, spacing: float = 0.1, max_draws: int = 60,
-                 skip: int = 0) -> GeneratedTrack:
+                 skip: int = 0, width: tuple[float, float] | None = None) -> GeneratedTrack:
     """The track of a (family, seed): deterministic, within the family's width and length
     limits (`FAMILY_LIMITS`) and passing `check_track`; `skip` passes over that many valid
     tracks of the stream first (the next choice when a later step, e.g. the raceline, fails).
-    Raises TrackGenError for an unknown family or when max_draws draws all fail."""
+    `width` (m, lo, hi) narrows the family's width range (a curriculum's band; None gives the
+    family's own tracks, unchanged). Raises TrackGenError for an unknown family, a band outside
+    the family's, or when max_draws draws all fail."""
     if family not in _BUILDERS:
         raise TrackGenError(f"unknown track family {family!r}; known: {', '.join(FAMILIES)}")
-    (w_lo, w_hi), (l_lo, l_hi) = FAMILY_LIMITS[family]
+    (w_lo, w_hi), (l_lo, l_hi) = width_band(family, width), FAMILY_LIMITS[family][1]
     rng = np.random.default_rng([int(seed), zlib.crc32(family.encode())])
     last = "no draw"
+    wlim = WIDTH_LIMITS if width is None else (w_lo, w_hi)  # None: the published streams as they were
     for draw in range(1, max_draws + 1):
         try:
-            c, r_min, extra = _BUILDERS[family](rng, spacing)
+            c, r_min, extra = _BUILDERS[family](rng, spacing, wlim)
         except TrackGenError as e:
             last = str(e)
             continue
@@ -216,6 +237,7 @@ def family_track(family: str, seed: int, *, spacing: float = 0.1, max_draws: int
                       "spacing": float(spacing), "wall_gap": WALL_GAP, "min_radius": float(r_min),
                       "width_min": float(tot.min()), "width_max": float(tot.max()),
                       "varying_width": bool(tot.max() - tot.min() > 1e-6), "clockwise": signed_area(c[:, :2]) < 0,
+                      **({} if width is None else {"width_band": [w_lo, w_hi]}),
                       **{k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in extra.items()}}
             return GeneratedTrack(c, params, draw, chk)
     raise TrackGenError(f"family {family!r} seed {seed}: no valid track in {max_draws} draws (last: {last})")

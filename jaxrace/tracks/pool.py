@@ -22,9 +22,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import cache_root
-from .families import FAMILIES, GENERATOR_VERSION, family_track
+from .families import FAMILIES, GENERATOR_VERSION, family_track, width_band
 
-__all__ = ["HELDOUT_SEEDS", "TRAIN_SEEDS", "cached_track", "make_pool", "pool_specs", "pool_track"]
+__all__ = ["HELDOUT_SEEDS", "TRAIN_SEEDS", "cached_track", "make_pool", "pool_specs", "pool_track", "track_name"]
 
 TRAIN_SEEDS = range(0, 1_000_000)
 HELDOUT_SEEDS = range(1_000_000, 1_100_000)
@@ -42,13 +42,25 @@ def pool_specs(seeds: Sequence[int], families: Sequence[str] = FAMILIES) -> list
     return [(families[i % len(families)], int(s)) for i, s in enumerate(seeds)]
 
 
-def _key(family: str, seed: int) -> dict:
-    return {"family": family, "seed": int(seed), "generator_version": GENERATOR_VERSION}
+def _key(family: str, seed: int, width=None) -> dict:
+    key = {"family": family, "seed": int(seed), "generator_version": GENERATOR_VERSION}
+    if width is not None:
+        key["width_band"] = [float(width[0]), float(width[1])]
+    return key
 
 
-def cached_track(out_dir: str | os.PathLike, family: str, seed: int) -> Path | None:
-    """The map yaml of (family, seed) under out_dir if it is there, complete and current."""
-    folder = Path(out_dir) / f"{family}_{int(seed)}"
+def track_name(family: str, seed: int, width: tuple[float, float] | None = None) -> str:
+    """The folder / track name of (family, seed), with the width band where one narrows it
+    (`family_track`'s `width`): hairpin_12 or hairpin_w0.8-1.3_12."""
+    if width is None:
+        return f"{family}_{int(seed)}"
+    return f"{family}_w{float(width[0]):g}-{float(width[1]):g}_{int(seed)}"
+
+
+def cached_track(out_dir: str | os.PathLike, family: str, seed: int, width=None) -> Path | None:
+    """The map yaml of (family, seed[, width band]) under out_dir if it is there, complete and
+    current."""
+    folder = Path(out_dir) / track_name(family, seed, width)
     name = folder.name
     meta, yml = folder / "track.json", folder / f"{name}_map.yaml"
     if not (meta.is_file() and yml.is_file() and (folder / f"{name}_raceline.csv").is_file()):
@@ -57,24 +69,26 @@ def cached_track(out_dir: str | os.PathLike, family: str, seed: int) -> Path | N
         info = json.loads(meta.read_text())
     except (OSError, ValueError):
         return None
-    return yml if info.get("key") == _key(family, seed) else None
+    return yml if info.get("key") == _key(family, seed, width) else None
 
 
-def pool_track(family: str, seed: int, out_dir: str | os.PathLike, preview: bool = False) -> Path:
-    """Make (or reuse) the track of (family, seed) under out_dir; returns its map yaml path."""
+def pool_track(family: str, seed: int, out_dir: str | os.PathLike, preview: bool = False,
+               width: tuple[float, float] | None = None) -> Path:
+    """Make (or reuse) the track of (family, seed) under out_dir, its width narrowed to the band
+    `width` (m) where given; returns its map yaml path."""
     from .generator import write_track_files
 
     root = Path(out_dir)
-    name = f"{family}_{int(seed)}"
+    name = track_name(family, seed, width)
     folder = root / name
-    hit = cached_track(root, family, seed)
+    hit = cached_track(root, family, seed, width)
     if hit is not None:
         return hit
     from .raceline import RacelineError
 
     tmp = root / f".{name}.tmp-{os.getpid()}"
     for skip in range(_RACELINE_TRIES):
-        tr = family_track(family, seed, skip=skip)
+        tr = family_track(family, seed, skip=skip, width=width)
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             s = write_track_files(tmp, name, tr, preview=preview)
@@ -85,46 +99,52 @@ def pool_track(family: str, seed: int, out_dir: str | os.PathLike, preview: bool
                 raise
     keep = ("centerline_length_m", "width_min_m", "width_max_m", "min_radius_m", "map_size_px", "attempts",
             "lap_length_m", "max_curvature", "lap_time_s", "min_wall_clearance_m", "iterations")
-    info = {"key": _key(family, seed), "params": {**tr.params, "skipped": skip},
+    info = {"key": _key(family, seed, width), "params": {**tr.params, "skipped": skip},
             **{k: s[k] for k in keep if k in s}}
     (tmp / "track.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
-    if folder.exists() and cached_track(root, family, seed) is None:
+    if folder.exists() and cached_track(root, family, seed, width) is None:
         shutil.rmtree(folder, ignore_errors=True)  # stale (older generator) or half-written
     try:
         os.replace(tmp, folder)
     except OSError:  # another maker got there first
         shutil.rmtree(tmp, ignore_errors=True)
-        if cached_track(root, family, seed) is None:
+        if cached_track(root, family, seed, width) is None:
             raise
     return folder / f"{name}_map.yaml"
 
 
 def _make_one(args) -> tuple[int, str, float]:
-    i, family, seed, out_dir = args
+    i, family, seed, out_dir, width = args
     t0 = time.perf_counter()
-    return i, str(pool_track(family, seed, out_dir)), time.perf_counter() - t0
+    return i, str(pool_track(family, seed, out_dir, width=width)), time.perf_counter() - t0
 
 
 def make_pool(seeds: Sequence[int], families: Sequence[str] = FAMILIES, out_dir: str | os.PathLike | None = None,
-              workers: int = 1, progress: bool = False) -> list[Path]:
+              workers: int = 1, progress: bool = False, width: tuple[float, float] | None = None) -> list[Path]:
     """Make (or reuse) one track per seed, the families in turn (see `pool_specs`), under
     out_dir (default: the cache, <cache_root>/pool); returns the map yaml paths in seed order.
+    `width` (m, lo, hi) narrows every family's widths to that band (a curriculum's pool; each
+    family must overlap it).
 
     workers > 1 makes the missing tracks in that many processes (spawned, so a caller that has
     JAX running is safe); progress shows a tqdm bar. Deterministic: the same (family, seed)
     gives byte-identical files whatever the workers.
     """
     specs = pool_specs(seeds, families)
+    if width is not None:
+        width = (float(width[0]), float(width[1]))
+        for fam in dict.fromkeys(f for f, _ in specs):
+            width_band(fam, width)  # refuses a band a family cannot give, before any work
     root = Path(out_dir) if out_dir is not None else cache_root() / "pool"
     root.mkdir(parents=True, exist_ok=True)
     paths: list[Path | None] = [None] * len(specs)
     todo = []
     for i, (fam, seed) in enumerate(specs):
-        hit = cached_track(root, fam, seed)
+        hit = cached_track(root, fam, seed, width)
         if hit is not None:
             paths[i] = hit
         else:
-            todo.append((i, fam, seed, str(root)))
+            todo.append((i, fam, seed, str(root), width))
     from tqdm.auto import tqdm
 
     with tqdm(total=len(specs), initial=len(specs) - len(todo), desc="tracks", unit="track",

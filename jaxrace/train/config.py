@@ -54,6 +54,9 @@ class Config:
     # quarter of them; the default gives converged ranges, as a real LiDAR (docs/decisions.md)
     lidar_iterations: int = 12
     lidar_refine_iterations: int = 36
+    # the marcher (jaxrace.sim.lidar.BACKENDS): "jax" (the budget above), "native" (the CPU
+    # kernel: f1tenth_gym's early-exit loop, no truncated ray) or "auto" (native on a CPU)
+    lidar_backend: str = "jax"
     speed_max: float = 3.0  # m/s, the speed action +1 maps to
     start_gap: tuple[float, float] = (1.0, 10.0)  # m, range of the second car's head start
     start_swap_prob: float = 0.5  # chance the cars swap start slots (self-play / pool envs)
@@ -78,6 +81,9 @@ class Config:
     track_pool: int = 0  # generated tracks (seeds track_pool_seed ..), 0: only `track`
     track_pool_families: tuple[str, ...] = ()  # families in turn (empty: all of them)
     track_pool_seed: int = 0  # first training seed of the pool
+    # m, (lo, hi): every pool family's widths narrowed to this band (a width curriculum's stage,
+    # e.g. a narrow-track fine-tune with --init-from); (0, 0): each family's own range
+    track_pool_width: tuple[float, float] = (0.0, 0.0)
     tracks_per_batch: int = 0  # tracks active at a time (0: all of `track` + the pool)
     track_refresh_every: int = 0  # updates between subset redraws (0: never)
 
@@ -146,7 +152,7 @@ class Config:
             object.__setattr__(self, "track", (self.track,))
         if isinstance(self.track_pool_families, str):
             object.__setattr__(self, "track_pool_families", (self.track_pool_families,))
-        for name in ("start_gap", "opp_speed", "hidden", "track", "track_pool_families",
+        for name in ("start_gap", "opp_speed", "hidden", "track", "track_pool_families", "track_pool_width",
                      "dr_mu", "dr_mass", "dr_lidar_noise", "dr_lidar_dropout"):
             v = getattr(self, name)
             if isinstance(v, list):
@@ -218,6 +224,10 @@ class Config:
             err(f"hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
         if self.opponent_state not in ("true", "estimated"):
             err(f"opponent_state must be 'true' or 'estimated', got {self.opponent_state!r}")
+        from jaxrace.sim.lidar import BACKENDS
+
+        if self.lidar_backend not in BACKENDS:
+            err(f"lidar_backend must be one of {', '.join(BACKENDS)}, got {self.lidar_backend!r}")
         if self.activation not in _ACTIVATIONS:
             err(f"activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
         if self.action_dist not in _ACTION_DISTS:
@@ -239,6 +249,15 @@ class Config:
         bad = [f for f in self.track_pool_families if f not in FAMILIES]
         if bad:
             err(f"track_pool_families has unknown families {bad}; known: {', '.join(FAMILIES)}")
+        if self.track_pool_width != (0.0, 0.0):
+            from jaxrace.tracks.families import width_band
+            from jaxrace.tracks.generator import TrackGenError
+
+            for fam in tuple(self.track_pool_families) or FAMILIES:
+                try:
+                    width_band(fam, self.track_pool_width)
+                except TrackGenError as e:
+                    err(f"track_pool_width: {e} (choose track_pool_families it overlaps)")
         if self.track_pool_seed + self.track_pool > len(TRAIN_SEEDS):
             err(f"track_pool_seed + track_pool must stay within the {len(TRAIN_SEEDS)} training "
                 f"seeds, got {self.track_pool_seed} + {self.track_pool}")
@@ -261,6 +280,11 @@ class Config:
         """Whether the training env simulates sensor noise (EnvConfig.sensor_noise)."""
         return (self.dr_lidar_noise[1] > 0 or self.dr_lidar_dropout[1] > 0
                 or self.dr_odom_noise > 0)
+
+    @property
+    def pool_width(self) -> tuple[float, float] | None:
+        """The pool's width band (m) for `make_pool`, or None for each family's own range."""
+        return None if self.track_pool_width == (0.0, 0.0) else tuple(self.track_pool_width)
 
     def pool_seeds(self) -> range:
         """The TRAIN_SEEDS of the generated training tracks (empty when track_pool is 0)."""

@@ -122,7 +122,8 @@ def env_config(cfg: Config, **static) -> EnvConfig:
     num_agents=1, scan_mode="full", opponent_state="true")."""
     kw = dict(num_agents=cfg.num_agents, substeps=cfg.substeps,
               lidar_iterations=cfg.lidar_iterations,
-              lidar_refine_iterations=cfg.lidar_refine_iterations)
+              lidar_refine_iterations=cfg.lidar_refine_iterations,
+              lidar_backend=cfg.lidar_backend)
     if cfg.opponent_state == "estimated":
         kw.update(opponent_state="estimated", scan_mode="full")
     kw.update(static)

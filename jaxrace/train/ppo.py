@@ -195,7 +195,7 @@ def training_track_paths(cfg: Config, workers: int | None = None) -> list[str]:
 
         fams = tuple(cfg.track_pool_families) or FAMILIES
         w = workers if workers is not None else min(4, os.cpu_count() or 1)
-        paths += [str(p) for p in make_pool(cfg.pool_seeds(), fams, workers=w)]
+        paths += [str(p) for p in make_pool(cfg.pool_seeds(), fams, workers=w, width=cfg.pool_width)]
     return paths
 
 
