@@ -133,16 +133,15 @@ def parse_args(argv=None):
     if args.heldout and not args.pool:
         ap.error("--heldout needs --pool N")
     if args.pool_width is not None:
-        from jaxrace.tracks.families import FAMILIES, width_band
+        from jaxrace.tracks.families import FAMILIES, check_width_band
         from jaxrace.tracks.generator import TrackGenError
 
         if not args.pool:
             ap.error("--pool-width needs --pool N")
-        for fam in tuple(args.pool_families or ()) or FAMILIES:
-            try:
-                width_band(fam, args.pool_width)
-            except TrackGenError as e:
-                ap.error(f"--pool-width: {e}")
+        try:
+            check_width_band(tuple(args.pool_families or ()) or FAMILIES, args.pool_width)
+        except TrackGenError as e:
+            ap.error(f"--pool-width: {e}")
     try:
         args.opp_specs = list(args.opponent or ["pure_pursuit:1.5"])
         args.opponents = [E.parse_opponent(s) for s in args.opp_specs]

@@ -429,8 +429,10 @@ def route_project(route: Route, p, xp=np, v=None, wrong_way: float = 4.0):
     points whose tangent runs against it count ``wrong_way`` [m^2] farther (squared
     distance): where two legs of the line pass close (a hairpin), a car is on the leg it
     drives along. Coarse to fine (:data:`ROUTE_COARSE_POINTS`): the nearest of every
-    stride-th point, then the nearest within a stride of it, which is the nearest point of
-    the whole line wherever no other part of the line comes within a coarse step of it."""
+    stride-th point, then the nearest within a stride of it; the same point as a search over
+    every point except where the velocity nearly crosses the line (there the full search may
+    jump to a farther point whose tangent agrees; 0.006% of queries on the pool's tracks,
+    docs/decisions.md)."""
     M = route.xy.shape[0]
     ds = route.length / M
 

@@ -38,7 +38,7 @@ from .generator import (
     turning_radius,
 )
 
-__all__ = ["FAMILIES", "FAMILY_LIMITS", "GENERATOR_VERSION", "LAB_ROOM", "family_track", "width_band"]
+__all__ = ["FAMILIES", "FAMILY_LIMITS", "GENERATOR_VERSION", "LAB_ROOM", "check_width_band", "family_track", "width_band"]
 
 GENERATOR_VERSION = 1  # bump when a family's recipe changes what a (family, seed) gives
 WIDTH_LIMITS = (0.8, 3.0)  # m, total track width over all families
@@ -199,6 +199,13 @@ def width_band(family: str, width: tuple[float, float] | None) -> tuple[float, f
     if hi <= w_lo or lo >= w_hi:
         raise TrackGenError(f"width band {lo}-{hi} m misses family {family!r} ({w_lo}-{w_hi} m)")
     return max(lo, w_lo), min(hi, w_hi)
+
+
+def check_width_band(families, width: tuple[float, float]) -> None:
+    """Raise TrackGenError naming the first of ``families`` that cannot give a track in the
+    band ``width`` (m, lo, hi) (:func:`width_band`)."""
+    for family in families:
+        width_band(family, width)
 
 
 def family_track(family: str, seed: int, *, spacing: float = 0.1, max_draws: int = 60,

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import cache_root
-from .families import FAMILIES, GENERATOR_VERSION, family_track, width_band
+from .families import FAMILIES, GENERATOR_VERSION, check_width_band, family_track
 
 __all__ = ["HELDOUT_SEEDS", "TRAIN_SEEDS", "cached_track", "make_pool", "pool_specs", "pool_track", "track_name"]
 
@@ -133,8 +133,7 @@ def make_pool(seeds: Sequence[int], families: Sequence[str] = FAMILIES, out_dir:
     specs = pool_specs(seeds, families)
     if width is not None:
         width = (float(width[0]), float(width[1]))
-        for fam in dict.fromkeys(f for f, _ in specs):
-            width_band(fam, width)  # refuses a band a family cannot give, before any work
+        check_width_band(dict.fromkeys(f for f, _ in specs), width)  # before any work
     root = Path(out_dir) if out_dir is not None else cache_root() / "pool"
     root.mkdir(parents=True, exist_ok=True)
     paths: list[Path | None] = [None] * len(specs)

@@ -250,14 +250,13 @@ class Config:
         if bad:
             err(f"track_pool_families has unknown families {bad}; known: {', '.join(FAMILIES)}")
         if self.track_pool_width != (0.0, 0.0):
-            from jaxrace.tracks.families import width_band
+            from jaxrace.tracks.families import check_width_band
             from jaxrace.tracks.generator import TrackGenError
 
-            for fam in tuple(self.track_pool_families) or FAMILIES:
-                try:
-                    width_band(fam, self.track_pool_width)
-                except TrackGenError as e:
-                    err(f"track_pool_width: {e} (choose track_pool_families it overlaps)")
+            try:
+                check_width_band(tuple(self.track_pool_families) or FAMILIES, self.track_pool_width)
+            except TrackGenError as e:
+                err(f"track_pool_width: {e} (choose track_pool_families it overlaps)")
         if self.track_pool_seed + self.track_pool > len(TRAIN_SEEDS):
             err(f"track_pool_seed + track_pool must stay within the {len(TRAIN_SEEDS)} training "
                 f"seeds, got {self.track_pool_seed} + {self.track_pool}")
