@@ -167,8 +167,8 @@ def reference_lookahead(speed_cap: float) -> float:
 
 
 def solo_horizon(track_data, speed_cap: float) -> float:
-    """s of a solo episode: room for two laps at 2.5x the raceline profile's lap time at the cap
-    (standing start included) plus 5 s."""
+    """s of a solo episode: two laps (the standing start's and the flying one), each given 1.25x
+    the raceline profile's lap time at the cap, plus 5 s."""
     return 1.25 * 2.0 * track_data.lap_time_at_cap(speed_cap) + 5.0
 
 

@@ -5,8 +5,13 @@ the line's normal on each side through the track's distance field. The passer fi
 where that distance is at least the opponent's half width + the passer's width + two
 clearances (one to the opponent, one to the wall). A pass needs such room over a stretch of
 the lap long enough to draw level and get ahead on one side, so the report gives the
-stretches (m of raceline, per side) besides the share of the lap. A purely geometric bound:
-it says where a pass fits, not whether a policy at the speeds involved can make it.
+stretches (m of raceline, per side) besides the share of the lap.
+
+`pass_gains` adds the speeds: over each stretch, the distance (m) a passer driving the
+raceline's speed profile gains on an opponent at a fixed speed (capped by the same profile, as
+the scripted opponents are). A pass from close behind to clear ahead gains 2 car lengths plus
+two clearances (`PASS_GAIN_M`); a stretch that cannot give that is too short at those speeds,
+however wide. Both are optimistic bounds: the passer beside the line is no faster than on it.
 """
 
 from __future__ import annotations
@@ -17,11 +22,12 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 
 from jaxrace.tracks.registry import TrackData
-from jaxrace.vehicle import CAR_WIDTH
+from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
-__all__ = ["PassingRoom", "passing_room", "side_room"]
+__all__ = ["PASS_GAIN_M", "PassingRoom", "pass_gains", "passing_room", "side_room"]
 
 MAX_REACH = 5.0  # m, farthest wall distance marched (wider counts as this)
+PASS_GAIN_M = 2.0 * CAR_LENGTH + 2.0 * 0.15  # m gained from 0.15 m behind to 0.15 m ahead
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,7 @@ class PassingRoom:
     share: float
     stretches_m: tuple[float, ...]
     need_m: float
+    spans: tuple[tuple[int, int], ...] = ()  # (first point, points) of each stretch, in order
 
     @property
     def longest_m(self) -> float:
@@ -63,14 +70,17 @@ def side_room(sdf: np.ndarray, world_to_cell, xy: np.ndarray, normal: np.ndarray
     return out
 
 
-def _runs(mask: np.ndarray, ds: float) -> list[float]:
-    """Lengths (m) of the circular runs of True in `mask`, points `ds` m apart."""
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first index, count) of the circular runs of True in `mask` (a run over the end counts
+    once and may start near the end)."""
+    n = len(mask)
     if mask.all():
-        return [len(mask) * ds]
-    m = np.roll(mask, -int(np.argmin(mask)))  # start on a False point: no run is split
+        return [(0, n)]
+    shift = int(np.argmin(mask))  # start on a False point: no run is split
+    m = np.roll(mask, -shift)
     edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    return [float((e - s) * ds) for s, e in zip(starts, ends)]
+    return [((int(a) + shift) % n, int(b - a)) for a, b in zip(starts, ends)]
 
 
 def passing_room(track: TrackData, clearance: float = 0.03,
@@ -85,5 +95,22 @@ def passing_room(track: TrackData, clearance: float = 0.03,
     room_l = side_room(track.sdf, track.map.world_to_cell, xy, left) >= need
     room_r = side_room(track.sdf, track.map.world_to_cell, xy, -left) >= need
     ds = track.length / len(xy)
-    runs = [r for r in _runs(room_l, ds) + _runs(room_r, ds) if r > 0]
-    return PassingRoom(float(np.mean(room_l | room_r)), tuple(runs), need)
+    spans = tuple(_runs(room_l) + _runs(room_r))
+    return PassingRoom(float(np.mean(room_l | room_r)), tuple(k * ds for _, k in spans), need,
+                       spans)
+
+
+def pass_gains(track: TrackData, room: PassingRoom, opponent_speed: float,
+               speed_cap: float = 3.0) -> tuple[float, ...]:
+    """Distance (m) gained over each stretch of `room` by a passer on `track`'s speed profile
+    (capped at `speed_cap` m/s) on an opponent at `opponent_speed` m/s (capped by the same
+    profile): the integral over the stretch of (1 - v_opp / v_pass) ds. Compare with
+    PASS_GAIN_M."""
+    if not opponent_speed > 0 or not speed_cap > 0:
+        raise ValueError(f"speeds must be > 0 m/s, got opponent {opponent_speed}, cap {speed_cap}")
+    v = np.minimum(track.line[:, 5], speed_cap)
+    if not np.all(v > 0):
+        raise ValueError(f"track {track.name!r} has a non-positive raceline speed")
+    gain = (1.0 - np.minimum(opponent_speed, v) / v) * (track.length / len(v))
+    n = len(v)
+    return tuple(float(gain[(a + np.arange(k)) % n].sum()) for a, k in room.spans)

@@ -255,7 +255,10 @@ class PPO:
     leads at the end and did not crash); pp_ahead / pp_collisions: the same in scripted-opponent
     envs; reward: mean scaled reward per valid learner step; and the learner's loss, pg_loss,
     v_loss, entropy, approx_kl, clip_frac, grad_norm (before clipping), lr (the annealed step
-    size), std (mean action std), explained_var.
+    size), std (mean action std), explained_var. Episodes that a track refresh restarts end
+    neither by a crash nor by the time limit and are not counted: with track_refresh_every x
+    num_steps shorter than an episode, every counted episode is a crash (collisions reads 1.0);
+    the evaluator's rates (jaxrace.eval) are the ones to compare.
     """
 
     def __init__(self, config: Config, tracks=None):
