@@ -34,12 +34,13 @@ PASS_GAIN_M = 2.0 * CAR_LENGTH + 2.0 * 0.15  # m gained from 0.15 m behind to 0.
 class PassingRoom:
     """`share`: fraction of raceline points with room on at least one side; `stretches_m`:
     lengths (m) of the runs of consecutive points with room on the left, then on the right
-    (a run over the lap's start counts once); `need_m`: the free distance asked for."""
+    (a run over the lap's start counts once); `need_m`: the free distance asked for; `spans`:
+    the same runs as (first raceline point, points), for `pass_gains`."""
 
     share: float
     stretches_m: tuple[float, ...]
     need_m: float
-    spans: tuple[tuple[int, int], ...] = ()  # (first point, points) of each stretch, in order
+    spans: tuple[tuple[int, int], ...]
 
     @property
     def longest_m(self) -> float:
