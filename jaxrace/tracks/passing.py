@@ -112,6 +112,6 @@ def pass_gains(track: TrackData, room: PassingRoom, opponent_speed: float,
     v = np.minimum(track.line[:, 5], speed_cap)
     if not np.all(v > 0):
         raise ValueError(f"track {track.name!r} has a non-positive raceline speed")
-    gain = (1.0 - np.minimum(opponent_speed, v) / v) * (track.length / len(v))
     n = len(v)
+    gain = (1.0 - np.minimum(opponent_speed, v) / v) * (track.length / n)
     return tuple(float(gain[(a + np.arange(k)) % n].sum()) for a, k in room.spans)
