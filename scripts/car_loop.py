@@ -28,16 +28,7 @@ import time
 import numpy as np
 
 from jaxrace.car import Driver, ObservationBuilder, Policy
-
-
-def slot_name(i) -> str:
-    """The obs_layout slot holding observation index i."""
-    from jaxrace.observation import layout as OL
-
-    for name, (lo, hi) in OL.SLOTS.items():
-        if i is not None and lo <= i < hi:
-            return name
-    return "-"
+from jaxrace.observation import layout as OL
 
 
 def main(argv=None) -> int:
@@ -63,6 +54,7 @@ def main(argv=None) -> int:
     from jaxrace.train.policy import env_config
 
     pol = Policy.load(args.policy)
+    slot_of = lambda i: "-" if i is None else OL.slot_of(i, pol.obs_version)
     track = args.track or pol.track
     if track is None:
         ap.error("the policy names no track; give --track")
@@ -91,8 +83,9 @@ def main(argv=None) -> int:
 
     def run(mode: str) -> dict:
         obs, st = reset(key_reset, params)
+        room = np.asarray(ts.line_room[0]) if pol.obs_version >= 2 else None
         driver = Driver(pol, ObservationBuilder.from_policy(pol) if same_line
-                        else ObservationBuilder(line, length))
+                        else ObservationBuilder(line, length, line_room=room))
         hold = jnp.asarray([0.0, -1.0])
         rec = {"xy": [], "cmd": [], "lap_times": [], "obs_err": 0.0, "obs_err_slot": None}
         info = None
@@ -141,7 +134,7 @@ def main(argv=None) -> int:
     same = (a["laps"] == b["laps"] and a["steps"] == b["steps"] and a["crashed"] == b["crashed"])
     print(f"same laps / length / outcome: {same}; max ego position difference {pos_diff:.2e} m, "
           f"max command difference {cmd_diff:.2e} (rad or m/s); car-module obs vs env obs "
-          f"{a['obs_err']:.2e} (slot {a['obs_err_slot']} {slot_name(a['obs_err_slot'])}) "
+          f"{a['obs_err']:.2e} (slot {a['obs_err_slot']} {slot_of(a['obs_err_slot'])}) "
           f"({time.perf_counter() - t0:.0f} s)")
     if args.json:
         print(json.dumps({"same_outcome": same, "max_pos_diff_m": pos_diff,

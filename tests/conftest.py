@@ -42,6 +42,50 @@ def run_on_two_devices(code: str, timeout: int = 600) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def noisy_pursuit_rollout(env, params, steps: int, seed: int, extra=None) -> dict:
+    """`steps` env steps of two pure-pursuit cars with action noise (numpy, leading time axis):
+    obs, scan, pose, x, s, lat, prev, valid, plus `extra(key, state)`'s dict of each new state."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxrace.env import drivers
+
+    @jax.jit
+    def roll(key):
+        _, st = env.reset(key, params)
+
+        def body(st, k):
+            k1, k2 = jax.random.split(k)
+            a = drivers.pure_pursuit(st, params, 1.5, jnp.array([2.6, 1.4]))
+            a = jnp.clip(a + 0.3 * jax.random.normal(k1, a.shape), -1.0, 1.0)
+            obs, st2, _, _, info = env.step(k2, st, a, params)
+            rec = dict(obs=obs, scan=info["scan"], pose=st2.cars.pose, x=st2.cars.x, s=st2.s,
+                       lat=st2.lat, prev=st2.prev_action, valid=info["valid"])
+            return st2, dict(rec, **(extra(k2, st2) if extra is not None else {}))
+
+        return jax.lax.scan(body, st, jax.random.split(key, steps))[1]
+
+    return jax.tree.map(np.asarray, roll(jax.random.PRNGKey(seed)))
+
+
+def ppo_after_updates(cfg, updates: int = 2):
+    """(PPO, its state after `updates` jitted rollout + learning steps, the last metrics)."""
+    import jax
+    import numpy as np
+
+    from jaxrace.train.ppo import PPO
+
+    ppo = PPO(cfg)
+    ro, le = ppo.timing_fns()
+    ro, le = jax.jit(ro), jax.jit(le)
+    state = jax.jit(ppo.init)(jax.random.PRNGKey(0))
+    for _ in range(updates):
+        state, m = le(*ro(state))
+    assert np.isfinite(np.asarray(jax.device_get(m["loss"]))).all()
+    return ppo, state, m
+
+
 def shared_path(*parts: str) -> Path:
     """Path inside ../shared, or skip the test when that folder (or file) is absent."""
     p = SHARED.joinpath(*parts)

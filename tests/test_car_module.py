@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import noisy_pursuit_rollout
 
 from jaxrace.car import Driver, ObservationBuilder, Policy
 from jaxrace.car.observation import FAST_NP, scan_angles_ok
@@ -67,31 +68,11 @@ def policy_setup(ring, tmp_path_factory):
 @pytest.fixture(scope="module")
 def rollout(ring):
     """STEPS env steps of two cars (pure pursuit + noise) with the full 1080-beam scan."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxrace.env import drivers
     from jaxrace.env.core import EnvConfig, RaceEnv
 
     ts, _ = ring
     env = RaceEnv(EnvConfig(scan_mode="full"))
-    params = env.default_params(ts, max_time=100.0)
-
-    @jax.jit
-    def roll(key):
-        _, st = env.reset(key, params)
-
-        def body(st, k):
-            k1, k2 = jax.random.split(k)
-            a = drivers.pure_pursuit(st, params, 1.5, jnp.array([2.6, 1.4]))
-            a = jnp.clip(a + 0.3 * jax.random.normal(k1, a.shape), -1.0, 1.0)
-            obs, st2, _, _, info = env.step(k2, st, a, params)
-            return st2, dict(obs=obs, scan=info["scan"], pose=st2.cars.pose, x=st2.cars.x,
-                             s=st2.s, lat=st2.lat, prev=st2.prev_action, valid=info["valid"])
-
-        return jax.lax.scan(body, st, jax.random.split(key, STEPS))[1]
-
-    return jax.tree.map(np.asarray, roll(jax.random.PRNGKey(3)))
+    return noisy_pursuit_rollout(env, env.default_params(ts, max_time=100.0), STEPS, 3)
 
 
 def _body_vel(x):

@@ -123,9 +123,12 @@ def test_format_errors(exported, tmp_path):
         Policy.load(_rewrite(path, tmp_path / "old.npz", format_version=0))
     with pytest.raises(PolicyFormatError, match="not a jaxrace-policy"):
         Policy.load(_rewrite(path, tmp_path / "other.npz", format="something-else"))
-    lay = dict(OL.layout_dict(), obs_version=OL.OBS_VERSION + 1)
+    lay = dict(OL.layout_dict(), obs_version=max(OL.VERSIONS) + 1)
     with pytest.raises(PolicyFormatError, match="observation layout version"):
         Policy.load(_rewrite(path, tmp_path / "obs.npz", obs_layout=lay))
+    lay = dict(OL.layout_dict(), obs_version=2)  # a 162-input file relabelled as layout 2
+    with pytest.raises(PolicyFormatError, match="obs_size"):
+        Policy.load(_rewrite(path, tmp_path / "obs2.npz", obs_layout=lay))
     lay = dict(OL.layout_dict(), beam_stride=5)
     with pytest.raises(PolicyFormatError, match="beam_stride"):
         Policy.load(_rewrite(path, tmp_path / "lay.npz", obs_layout=lay))

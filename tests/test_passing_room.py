@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from jaxrace.tracks.maps import OccupancyMap
-from jaxrace.tracks.passing import PASS_GAIN_M, pass_gains, passing_room, side_room
+from jaxrace.tracks.passing import PASS_GAIN_M, pass_gains, passing_room
 from jaxrace.tracks.registry import TrackData
+from jaxrace.tracks.room import side_room
 
 RES = 0.02
 

@@ -258,7 +258,7 @@ def test_checkpoint_round_trip_and_bitwise_resume(small, tmp_path):
         ckpt.check_config(cfg, cfg.replace(num_envs=8))
     ckpt.check_config(cfg, cfg.replace(num_updates=999))  # allowed on resume
     m = json.loads((tmp_path / "ck" / "meta.json").read_text())
-    m["obs_version"] = OL.OBS_VERSION + 1
+    m["obs_version"] = max(OL.VERSIONS) + 1
     (tmp_path / "ck" / "meta.json").write_text(json.dumps(m))
     with pytest.raises(ckpt.CheckpointError, match="observation layout version"):
         ckpt.restore(tmp_path / "ck", ppo)

@@ -8,11 +8,11 @@ import os
 import jax
 import numpy as np
 import pytest
+from conftest import ppo_after_updates
 
 from jaxrace.observation import layout as OL
 from jaxrace.train.config import Config, ConfigError
 from jaxrace.train.policy import env_config
-from jaxrace.train.ppo import PPO
 
 
 def test_config_option_reaches_the_env():
@@ -38,14 +38,8 @@ def test_cpu_estimated_preset_is_cpu_on_estimated_states():
 def test_ppo_update_on_estimated_states():
     cfg = Config.preset("test", opponent_state="estimated", num_envs=8, num_steps=8,
                         num_updates=2)
-    ppo = PPO(cfg)
+    ppo, state, _ = ppo_after_updates(cfg, 2)
     assert ppo.env.config.opponent_state == "estimated"
-    ro, le = ppo.timing_fns()
-    ro, le = jax.jit(ro), jax.jit(le)
-    state = jax.jit(ppo.init)(jax.random.PRNGKey(0))
-    for _ in range(2):
-        state, m = le(*ro(state))
-    assert np.isfinite(np.asarray(jax.device_get(m["loss"]))).all()
-    _, traj, *_ = ro(state)
+    _, traj, *_ = jax.jit(ppo.timing_fns()[0])(state)
     obs = np.asarray(traj.obs)
     assert np.isfinite(obs).all() and obs.shape[-1] == OL.OBS_SIZE

@@ -1,7 +1,7 @@
 """The exported policy file (``jaxrace-policy`` v1) and its numpy forward pass (no JAX).
 
     policy = Policy.load("policy.npz")        # written by jaxrace-export / jaxrace.train.export
-    steer, speed = policy.act(obs)            # obs (162,) -> rad, m/s, clipped to the limits
+    steer, speed = policy.act(obs)            # obs (obs_size,) -> rad, m/s, clipped
 
 The file is an ``.npz`` archive: ``meta`` (a JSON string) plus plain float32 arrays (layout in
 `jaxrace.train.export`). Anything that is not such a file, is truncated, corrupt, newer than
@@ -53,13 +53,6 @@ def require_finite(x, what: str, error: type = ValueError) -> None:
                     f"{flat[bad[:10]].tolist()}")
 
 
-def _slot_of(i: int) -> str:
-    for name, (a, b) in OL.SLOTS.items():
-        if a <= i < b:
-            return name
-    return "?"
-
-
 def _act_fn(name: str):
     if name == "relu":
         return lambda x: np.maximum(x, 0.0, out=x)
@@ -73,7 +66,9 @@ def _act_fn(name: str):
 
 
 class Policy:
-    """The actor of an exported policy: observation (162,) -> command (steer rad, speed m/s).
+    """The actor of an exported policy: observation (obs_size,) -> command (steer rad, speed
+    m/s). `obs_version` / `obs_size`: the observation layout it was trained on (162 inputs for
+    version 1, 182 for 2); `raceline_room` (N, 2) m: layout 2's room beside the stored raceline.
 
     Forward pass (float32, as the trainer): z = clip((obs - mean) / sqrt(var + eps), -c, c)
     (if the run normalised observations), h = act(z W_0 + b_0) ... , u = h W_out + b_out, and
@@ -87,9 +82,11 @@ class Policy:
         self.activation = meta["activation"]
         self.action_dist = meta["action_dist"]
         self._act = _act_fn(self.activation)
+        self.obs_version = int(meta["obs_layout"]["obs_version"])
+        self.obs_size = OL.obs_size(self.obs_version)
         names = list(meta["layers"])
         self.layers: list[tuple[np.ndarray, np.ndarray]] = []
-        width = OL.OBS_SIZE
+        width = self.obs_size
         for name in names:
             try:
                 w = np.ascontiguousarray(arrays[f"{name}.kernel"], dtype=np.float32)
@@ -111,8 +108,8 @@ class Policy:
         self.norm_clip = float(norm["clip"])
         mean = np.asarray(arrays.get("obs_mean"), dtype=np.float32)
         var = np.asarray(arrays.get("obs_var"), dtype=np.float32)
-        if mean.shape != (OL.OBS_SIZE,) or var.shape != (OL.OBS_SIZE,):
-            raise PolicyFormatError(f"obs_mean / obs_var must be ({OL.OBS_SIZE},), got "
+        if mean.shape != (self.obs_size,) or var.shape != (self.obs_size,):
+            raise PolicyFormatError(f"obs_mean / obs_var must be ({self.obs_size},), got "
                                     f"{mean.shape} / {var.shape}")
         require_finite(mean, "obs_mean", PolicyFormatError)
         if not (np.isfinite(var).all() and (var >= 0).all()):
@@ -142,8 +139,18 @@ class Policy:
             raise PolicyFormatError(f"raceline length must be a positive number (m), got "
                                     f"{self.raceline_length!r}")
         self.track = rl.get("track")
+        room = arrays.get("raceline_room")
+        self.raceline_room = None if room is None else np.asarray(room, dtype=np.float32)
+        if self.raceline_room is not None:
+            if self.raceline_xy is None or self.raceline_room.shape != self.raceline_xy.shape:
+                raise PolicyFormatError(f"raceline_room must be (N, 2) beside raceline_xy, got "
+                                        f"{self.raceline_room.shape}")
+            require_finite(self.raceline_room, "raceline_room", PolicyFormatError)
+        if self.obs_version >= 2 and self.raceline_xy is not None and self.raceline_room is None:
+            raise PolicyFormatError("observation layout 2 needs raceline_room beside "
+                                    "raceline_xy: re-export the policy")
         # preallocated buffers of the single-observation path
-        self._z = np.empty(OL.OBS_SIZE, np.float32)
+        self._z = np.empty(self.obs_size, np.float32)
         self._h = [np.empty(w.shape[1], np.float32) for w, _ in self.layers]
 
     # ------------------------------------------------------------------ loading
@@ -182,15 +189,16 @@ class Policy:
 
     # ------------------------------------------------------------------ acting
     def act_normalized(self, obs, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Action(s) in [-1, 1], shape (..., 2), for raw observation(s) (..., 162).
+        """Action(s) in [-1, 1], shape (..., 2), for raw observation(s) (..., obs_size).
 
         rng=None: the deterministic (mean) action tanh(u). With a numpy Generator, a sample of
         the policy's distribution: "gaussian" clip(tanh(u) + std n, -1, 1) (the env's clip),
         "tanh" tanh(u + std n), n ~ N(0, 1). NaN/inf anywhere in obs raises ValueError.
         """
         x = np.asarray(obs)
-        if x.shape[-1:] != (OL.OBS_SIZE,):
-            raise ValueError(f"obs must have shape (..., {OL.OBS_SIZE}), got {x.shape}")
+        if x.shape[-1:] != (self.obs_size,):
+            raise ValueError(f"obs must have shape (..., {self.obs_size}) (layout "
+                             f"{self.obs_version}), got {x.shape}")
         if x.ndim == 1:
             if not math.isfinite(float(np.add.reduce(x, dtype=np.float64))):
                 self._raise_nonfinite(x)
@@ -214,10 +222,10 @@ class Policy:
         return a
 
     def act(self, obs, rng: np.random.Generator | None = None) -> tuple[float, float]:
-        """(steering angle rad, speed m/s) for one observation (162,), clipped to the limits."""
+        """(steering angle rad, speed m/s) for one observation (obs_size,), clipped."""
         x = np.asarray(obs)
         if x.ndim != 1:
-            raise ValueError(f"act takes one observation ({OL.OBS_SIZE},); got {x.shape} (use "
+            raise ValueError(f"act takes one observation ({self.obs_size},); got {x.shape} (use "
                              "act_normalized + command for batches)")
         a = self.act_normalized(x, rng)
         return self._command1(float(a[0]), float(a[1]))
@@ -244,7 +252,7 @@ class Policy:
     def _raise_nonfinite(self, x):
         bad = np.argwhere(~np.isfinite(x))
         idx = sorted({int(b[-1]) for b in bad})
-        slots = sorted({_slot_of(i) for i in idx})
+        slots = sorted({OL.slot_of(i, self.obs_version) for i in idx})
         raise ValueError(f"observation has NaN/inf at index {idx[:10]} (slots {slots}); refusing "
                          "to act on it")
 
@@ -302,11 +310,12 @@ def _check_meta(meta: dict) -> None:
     lay = meta.get("obs_layout")
     if not isinstance(lay, dict):
         raise PolicyFormatError("missing obs_layout")
-    if lay.get("obs_version") != OL.OBS_VERSION:
+    version = lay.get("obs_version")
+    if isinstance(version, bool) or version not in OL.VERSIONS:
         raise PolicyFormatError(f"the policy was trained on observation layout version "
-                                f"{lay.get('obs_version')}, this jaxrace builds version "
-                                f"{OL.OBS_VERSION}: its inputs would not match")
-    want = OL.layout_dict()
+                                f"{version!r}, this jaxrace builds versions "
+                                f"{', '.join(map(str, OL.VERSIONS))}: its inputs would not match")
+    want = OL.layout_dict(version)
     diff = {k: (lay.get(k), want[k]) for k in want if lay.get(k) != want[k]}
     if diff:
         raise PolicyFormatError(f"observation layout parameters differ (file, here): {diff}")

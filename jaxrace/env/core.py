@@ -87,8 +87,12 @@ class EnvConfig:
     # scan_mode "full"); `estimator` its settings (None: EstimatorConfig(), the simulated car)
     opponent_state: str = "true"
     estimator: EstimatorConfig | None = None
+    # the observation layout (jaxrace.observation.layout): 1, the paper's 162 inputs; 2 adds
+    # the room beside the raceline at the ego's waypoints (182)
+    obs_version: int = OL.OBS_VERSION
 
     def __post_init__(self):
+        OL.check_version(self.obs_version)
         if self.num_agents < 1:
             raise ValueError(f"num_agents must be >= 1, got {self.num_agents}")
         if self.substeps < 1:
@@ -216,7 +220,8 @@ class RaceEnv:
 
     @property
     def obs_size(self) -> int:
-        return OL.OBS_SIZE
+        """Length of one car's observation (its layout version's)."""
+        return OL.obs_size(self.config.obs_version)
 
     def default_params(self, tracks: TrackSet, **overrides) -> EnvParams:
         """EnvParams for `tracks` with keyword overrides, checked against this env's config."""
@@ -336,7 +341,7 @@ class RaceEnv:
             prev_action=jnp.zeros((a, 2), f), lidar_noise=noise, lidar_dropout=dropout,
             odom_noise=odom, time=jnp.zeros((), f), steps=jnp.zeros((), jnp.int32),
             done=jnp.zeros((), bool), ep_return=jnp.zeros((a,), f),
-            last_obs=jnp.zeros((a, OL.OBS_SIZE), f),
+            last_obs=jnp.zeros((a, self.obs_size), f),
             opp_track=(estimated.init_track(a, self.config.estimator_config)
                        if self.config.opponent_state == "estimated" else None),
         )
@@ -418,16 +423,18 @@ class RaceEnv:
 
     def _build(self, state: EnvState, obs_scan, ego_vel, opp_pose, opp_vel, present, s_opp,
                gap, params: EnvParams):
-        """(A, 162) observations from each car's view of its opponent (leaves (A, ...))."""
+        """(A, obs_size) observations from each car's view of its opponent (leaves (A, ...))."""
         ts = params.tracks
         line = ts.line_xy[state.track_id]
         length = ts.length[state.track_id]
+        room = ts.line_room[state.track_id] if self.config.obs_version >= 2 else None
         pose = state.cars.pose
 
         def one_obs(i):
             return build_observation(
                 jnp, obs_scan[i], pose[i], ego_vel[i], opp_pose[i], opp_vel[i], present[i],
-                line, length, state.s[i], state.lat[i], s_opp[i], gap[i], state.prev_action[i])
+                line, length, state.s[i], state.lat[i], s_opp[i], gap[i], state.prev_action[i],
+                room)
 
         return jax.vmap(one_obs)(jnp.arange(self.num_agents))
 

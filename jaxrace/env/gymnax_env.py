@@ -31,7 +31,6 @@ except ImportError as e:  # pragma: no cover - exercised only without the extra
 
 from jaxrace.env import drivers
 from jaxrace.env.core import EnvParams, EnvState, RaceEnv
-from jaxrace.observation import layout as OL
 
 __all__ = ["RaceGymnax", "SingleAgentParams"]
 
@@ -73,7 +72,7 @@ class RaceGymnax(environment.Environment):
         return 2
 
     def observation_space(self, params: SingleAgentParams | None = None) -> spaces.Box:
-        return spaces.Box(-jnp.inf, jnp.inf, (OL.OBS_SIZE,), jnp.float32)
+        return spaces.Box(-jnp.inf, jnp.inf, (self.race.obs_size,), jnp.float32)
 
     def action_space(self, params: SingleAgentParams | None = None) -> spaces.Box:
         return spaces.Box(-1.0, 1.0, (2,), jnp.float32)

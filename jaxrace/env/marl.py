@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace.env.core import EnvParams, EnvState, RaceEnv
-from jaxrace.observation import layout as OL
 
 __all__ = ["MultiAgentRace", "agent_names"]  # and RaceParallelEnv (built on first use)
 
@@ -40,7 +39,7 @@ class MultiAgentRace:
         self.num_agents = race.num_agents
 
     def observation_space_shape(self, agent: str) -> tuple[int, ...]:
-        return (OL.OBS_SIZE,)
+        return (self.race.obs_size,)
 
     def action_space_shape(self, agent: str) -> tuple[int, ...]:
         return (2,)
@@ -102,7 +101,7 @@ def _make_parallel_class():
             self.params = self.race.default_params(load_trackset(track)[0], **params)
             self.possible_agents = agent_names(self.race.num_agents)
             self.agents: list[str] = []
-            self._obs_space = spaces.Box(-np.inf, np.inf, (OL.OBS_SIZE,), np.float32)
+            self._obs_space = spaces.Box(-np.inf, np.inf, (self.race.obs_size,), np.float32)
             self._act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
             race, p = self.race, self.params
 

@@ -19,14 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import map_coordinates
 
 from jaxrace.tracks.registry import TrackData
 from jaxrace.vehicle import CAR_LENGTH, CAR_WIDTH
 
-__all__ = ["PASS_GAIN_M", "PassingRoom", "pass_gains", "passing_room", "side_room"]
+__all__ = ["PASS_GAIN_M", "PassingRoom", "pass_gains", "passing_room"]
 
-MAX_REACH = 5.0  # m, farthest wall distance marched (wider counts as this)
 PASS_GAIN_M = 2.0 * CAR_LENGTH + 2.0 * 0.15  # m gained from 0.15 m behind to 0.15 m ahead
 
 
@@ -51,26 +49,6 @@ class PassingRoom:
         return sum(x >= length_m for x in self.stretches_m)
 
 
-def side_room(sdf: np.ndarray, world_to_cell, xy: np.ndarray, normal: np.ndarray,
-              step: float = 0.01) -> np.ndarray:
-    """Free distance (m) from each point `xy` (N, 2) to the wall along `normal` (N, 2, unit):
-    the first distance where the bilinear distance field `sdf` (H, W; m, > 0 free, cell
-    centres at +0.5) reaches 0, capped at MAX_REACH."""
-    if step <= 0:
-        raise ValueError(f"step must be > 0 m, got {step}")
-    out = np.full(len(xy), MAX_REACH)
-    open_ = np.ones(len(xy), bool)
-    for r in np.arange(0.0, MAX_REACH, step):
-        cr = world_to_cell(xy + r * normal) - 0.5
-        v = map_coordinates(sdf, [cr[:, 1], cr[:, 0]], order=1, mode="nearest")
-        hit = open_ & (v <= 0.0)
-        out[hit] = r
-        open_ &= ~hit
-        if not open_.any():
-            break
-    return out
-
-
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """(first index, count) of the circular runs of True in `mask` (a run over the end counts
     once and may start near the end)."""
@@ -91,11 +69,9 @@ def passing_room(track: TrackData, clearance: float = 0.03,
     if clearance < 0:
         raise ValueError(f"clearance must be >= 0 m, got {clearance}")
     need = 0.5 * opponent_width + passer_width + 2.0 * clearance
-    xy, psi = track.line[:, 1:3], track.line[:, 3]
-    left = np.stack([-np.sin(psi), np.cos(psi)], axis=1)
-    room_l = side_room(track.sdf, track.map.world_to_cell, xy, left) >= need
-    room_r = side_room(track.sdf, track.map.world_to_cell, xy, -left) >= need
-    ds = track.length / len(xy)
+    room = track.room >= need
+    room_l, room_r = room[:, 0], room[:, 1]
+    ds = track.length / len(room)
     spans = tuple(_runs(room_l) + _runs(room_r))
     return PassingRoom(float(np.mean(room_l | room_r)), tuple(k * ds for _, k in spans), need,
                        spans)

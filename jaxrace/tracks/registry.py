@@ -19,6 +19,7 @@ folder, or any F1TENTH map yaml; a missing centerline or raceline is generated a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -40,6 +41,7 @@ from jaxrace.tracks.formats import (
     write_raceline_csv,
 )
 from jaxrace.tracks.maps import MapError, OccupancyMap, distance_field, load_map
+from jaxrace.tracks.room import line_room
 
 __all__ = [
     "DEFAULT_TRACK",
@@ -73,6 +75,12 @@ class TrackData:
     centerline: np.ndarray  # (Nc, 4) [x, y, w_right, w_left]
     raceline_raw: np.ndarray  # (M, 7) the raceline as read/made (open loop)
 
+    @functools.cached_property
+    def room(self) -> np.ndarray:
+        """(N, 2) free distance (m) [left, right] from each `line` point to the wall along the
+        line's normal, up to `jaxrace.tracks.room.MAX_REACH` (computed once per track)."""
+        return line_room(self.sdf, self.map.world_to_cell, self.line[:, 1:3], self.line[:, 3])
+
     @property
     def lap_time_estimate(self) -> float:
         """Lap time (s) of the raceline's own speed profile."""
@@ -99,6 +107,7 @@ class TrackSet:
     line_kappa: jax.Array  # (T, N) curvature (1/m, > 0 left)
     line_v: jax.Array  # (T, N) raceline speed profile (m/s)
     line_width: jax.Array  # (T, N) free distance to the nearest wall at the point (m)
+    line_room: jax.Array  # (T, N, 2) free distance [left, right] along the normal (m)
     length: jax.Array  # (T,) lap length (m)
 
     @property
@@ -292,6 +301,7 @@ def stack_tracks(tracks: Sequence[TrackData], capacity: int | None = None) -> Tr
         line_kappa=jnp.asarray(line[..., 4]),
         line_v=jnp.asarray(line[..., 5]),
         line_width=jnp.asarray(line[..., 6]),
+        line_room=jnp.asarray(np.stack([t.room for t in tracks]).astype(np.float32)),
         length=jnp.asarray([t.length for t in tracks], jnp.float32),
     )
 

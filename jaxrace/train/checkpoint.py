@@ -108,8 +108,8 @@ def save_checkpoint(directory, state, config: Config, extra: dict | None = None)
     blob = serialization.msgpack_serialize(serialization.to_state_dict(host))
     meta = {
         "format_version": FORMAT_VERSION,
-        "obs_version": OL.OBS_VERSION,
-        "obs_layout": OL.layout_dict(),
+        "obs_version": config.obs_version,
+        "obs_layout": OL.layout_dict(config.obs_version),
         "config": config.to_dict(),
         "update": int(np.asarray(host.update)),
         "jax_version": jax.__version__,
@@ -154,10 +154,15 @@ def load_meta(directory) -> dict:
         raise CheckpointError(f"checkpoint {directory} has format_version {fv}; this code reads "
                               f"version {FORMAT_VERSION}")
     ov = meta.get("obs_version")
-    if ov != OL.OBS_VERSION:
+    saved = meta.get("config")
+    cv = saved.get("obs_version", 1) if isinstance(saved, dict) else 1  # v1 configs lack it
+    if isinstance(ov, bool) or ov not in OL.VERSIONS:
         raise CheckpointError(f"checkpoint {directory} was trained on observation layout "
-                              f"version {ov}, but jaxrace.obs_layout.OBS_VERSION is "
-                              f"{OL.OBS_VERSION}: the policy's inputs would not match")
+                              f"version {ov!r}; this jaxrace builds versions "
+                              f"{', '.join(map(str, OL.VERSIONS))}: its inputs would not match")
+    if ov != cv:
+        raise CheckpointError(f"checkpoint {directory}: meta.json says observation layout "
+                              f"{ov} but its config says {cv}")
     return meta
 
 

@@ -64,6 +64,9 @@ class Config:
     # the observation's opponent slots: "true" states, or "estimated" by each car's opponent
     # estimator in the env (the car's own code; trains on the full 1080-beam scan, slower)
     opponent_state: str = "true"
+    # the observation layout (jaxrace.observation.layout): 1, the paper's 162 inputs; 2 adds the
+    # room beside the raceline ahead (182); the exported policy file says which the car builds
+    obs_version: int = 1
     # reward weights (see jaxrace.env.RewardWeights); sweepable through HyperParams
     rew_velocity: float = _DEFAULT_REWARDS.velocity
     rew_progress: float = _DEFAULT_REWARDS.progress
@@ -222,6 +225,10 @@ class Config:
             err(f"track must be a non-empty tuple of names/paths, got {self.track!r}")
         if not self.hidden or not all(isinstance(h, int) and h >= 1 for h in self.hidden):
             err(f"hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
+        from jaxrace.observation import layout as OL
+
+        if isinstance(self.obs_version, bool) or self.obs_version not in OL.VERSIONS:
+            err(f"obs_version must be one of {OL.VERSIONS}, got {self.obs_version!r}")
         if self.opponent_state not in ("true", "estimated"):
             err(f"opponent_state must be 'true' or 'estimated', got {self.opponent_state!r}")
         from jaxrace.sim.lidar import BACKENDS

@@ -17,8 +17,9 @@ File format ``jaxrace-policy`` version 1, an ``.npz`` archive (`numpy.savez`, no
   ``num_points``), ``env`` (the env parameters given), ``config`` (the trainer's Config dict, for
   provenance), ``source``, ``created``, ``jaxrace_version``.
 - ``<layer>.kernel`` (in, out) and ``<layer>.bias`` (out,) float32 for every layer; ``log_std``
-  (2,); ``obs_mean``, ``obs_var`` (162,) float32; ``raceline_xy`` (N, 2) float32 m: the exact
-  points the env used (spacing length / N).
+  (2,); ``obs_mean``, ``obs_var`` (obs_size,) float32 (162 for layout 1, 182 for 2);
+  ``raceline_xy`` (N, 2) float32 m: the exact points the env used (spacing length / N);
+  ``raceline_room`` (N, 2) float32 m, layout 2 only: the env's room [left, right] beside them.
 
 Why npz rather than safetensors: the car then needs nothing but numpy (already a dependency of
 any ROS Python node) -- safetensors would add a compiled package to the car's environment for no
@@ -81,17 +82,19 @@ def export_arrays(
     norm_eps: float | None = None,
     raceline_xy=None,
     raceline_length: float | None = None,
+    raceline_room=None,
     track: str | None = None,
     source: Any = None,
 ) -> dict[str, np.ndarray]:
     """The policy file's entries (name -> numpy array, ``meta`` a JSON string array).
 
     params: the flax params ({"params": {...}} or the inner dict) of `jaxrace.networks.
-    ActorCritic`; only the actor and log_std are kept. obs_mean / obs_var: (162,) normaliser
-    statistics. config_dict: needs hidden, activation, action_dist, norm_obs, obs_clip (the
-    trainer's Config.to_dict()). env_dict: needs steer_max (rad), speed_min, speed_max (m/s).
+    ActorCritic`; only the actor and log_std are kept. obs_mean / obs_var: (obs_size,)
+    normaliser statistics. config_dict: needs hidden, activation, action_dist, norm_obs,
+    obs_clip (the trainer's Config.to_dict()); its obs_version (default 1) is the layout. env_dict: needs steer_max (rad), speed_min, speed_max (m/s).
     norm_eps: default the trainer's (`jaxrace.train.policy.NORM_EPS`). raceline_xy (N, 2) m and raceline_length m: the env's
-    resampled line (stored for the car's observation builder).
+    resampled line (stored for the car's observation builder); raceline_room (N, 2) m: the
+    env's room beside it (layout 2 needs it with the line).
     """
     p = params.get("params", params) if isinstance(params, Mapping) else None
     if not isinstance(p, Mapping):
@@ -105,7 +108,12 @@ def export_arrays(
     hidden = [int(h) for h in config_dict["hidden"]]
     names = [f"actor_{i}" for i in range(len(hidden))] + ["actor_out"]
     out: dict[str, np.ndarray] = {}
-    width = OL.OBS_SIZE
+    version = config_dict.get("obs_version", 1)
+    try:
+        n_obs = OL.obs_size(version)
+    except ValueError as e:
+        raise ValueError(f"config_dict: {e}") from None
+    width = n_obs
     for name, size in zip(names, hidden + [2]):
         if name not in p:
             raise ValueError(f"params lack layer {name!r} (have {sorted(p)})")
@@ -121,8 +129,8 @@ def export_arrays(
     out["log_std"] = np.asarray(p.get("log_std", np.zeros(2)), np.float32).reshape(2)
     mean = np.asarray(obs_mean, np.float32)
     var = np.asarray(obs_var, np.float32)
-    if mean.shape != (OL.OBS_SIZE,) or var.shape != (OL.OBS_SIZE,):
-        raise ValueError(f"obs_mean / obs_var must be ({OL.OBS_SIZE},), got {mean.shape} / "
+    if mean.shape != (n_obs,) or var.shape != (n_obs,):
+        raise ValueError(f"obs_mean / obs_var must be ({n_obs},), got {mean.shape} / "
                          f"{var.shape}")
     if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()):
         raise ValueError("obs_mean / obs_var must be finite, var >= 0")
@@ -133,6 +141,12 @@ def export_arrays(
         if xy.ndim != 2 or xy.shape[1] != 2 or raceline_length is None:
             raise ValueError(f"raceline_xy must be (N, 2) with raceline_length, got {xy.shape}")
         out["raceline_xy"] = xy
+        if raceline_room is not None:
+            room = np.asarray(raceline_room, np.float32)
+            if room.shape != xy.shape:
+                raise ValueError(f"raceline_room must be {xy.shape} like raceline_xy, got "
+                                 f"{room.shape}")
+            out["raceline_room"] = room
         # the env computes in float32: store the float32 length (exactly representable)
         raceline = {"track": track, "length": float(np.float32(raceline_length)),
                     "length_f64": float(raceline_length), "num_points": int(xy.shape[0])}
@@ -155,7 +169,7 @@ def export_arrays(
                    "speed_max": float(env_dict["speed_max"]),
                    "formula": "a = tanh(head); steer = a0 steer_max; speed = speed_min + "
                               "(a1 + 1) / 2 (speed_max - speed_min)"},
-        "obs_layout": OL.layout_dict(),
+        "obs_layout": OL.layout_dict(version),
         "raceline": raceline,
         "env": _jsonable(dict(env_dict)),
         "config": _jsonable(dict(config_dict)),
@@ -215,6 +229,7 @@ def checkpoint_export_inputs(checkpoint: str | os.PathLike, track: str | None = 
                 obs_var=np.asarray(norm.var), obs_count=np.asarray(norm.count),
                 config_dict=cfg.to_dict(), env_dict=env_dict_of(cfg),
                 raceline_xy=np.asarray(ts.line_xy[0]), raceline_length=float(ts.length[0]),
+                raceline_room=np.asarray(ts.line_room[0]) if cfg.obs_version >= 2 else None,
                 track=str(track),
                 source={"checkpoint": os.path.abspath(os.fspath(pol.path)),
                         "update": pol.update, "created": pol.created})

@@ -120,7 +120,7 @@ def env_config(cfg: Config, **static) -> EnvConfig:
     """The EnvConfig a policy of `cfg` trains in (cars, sub-steps, LiDAR budget, opponent
     state: "estimated" runs the full scan); `static` overrides or adds EnvConfig fields (e.g.
     num_agents=1, scan_mode="full", opponent_state="true")."""
-    kw = dict(num_agents=cfg.num_agents, substeps=cfg.substeps,
+    kw = dict(num_agents=cfg.num_agents, substeps=cfg.substeps, obs_version=cfg.obs_version,
               lidar_iterations=cfg.lidar_iterations,
               lidar_refine_iterations=cfg.lidar_refine_iterations,
               lidar_backend=cfg.lidar_backend)
@@ -201,7 +201,7 @@ def load_policy(checkpoint: str | os.PathLike) -> CheckpointPolicy:
     except (ValueError, TypeError, KeyError) as e:
         raise CheckpointError(f"checkpoint {p} has an unreadable config: {e}") from None
     target = jax.eval_shape(make_network(cfg).init, jax.random.PRNGKey(0),
-                            jnp.zeros((1, OL.OBS_SIZE), jnp.float32))
+                            jnp.zeros((1, OL.obs_size(cfg.obs_version)), jnp.float32))
     try:
         raw, norm = sd["params"], sd["obs_norm"]
         stats = RunningStats(*(jnp.asarray(np.asarray(norm[k], np.float32))
@@ -225,8 +225,9 @@ def load_policy(checkpoint: str | os.PathLike) -> CheckpointPolicy:
                                   f"{a.shape}, its config (hidden {cfg.hidden}) needs {t.shape}")
         leaves.append(jnp.asarray(a, t.dtype))
     params = jax.tree.unflatten(jax.tree.structure(target), leaves)
-    if stats.mean.shape != (OL.OBS_SIZE,) or stats.var.shape != (OL.OBS_SIZE,):
-        raise CheckpointError(f"checkpoint {p}: obs_norm mean / var must be ({OL.OBS_SIZE},), "
+    size = OL.obs_size(cfg.obs_version)
+    if stats.mean.shape != (size,) or stats.var.shape != (size,):
+        raise CheckpointError(f"checkpoint {p}: obs_norm mean / var must be ({size},), "
                               f"got {stats.mean.shape} / {stats.var.shape}")
     return CheckpointPolicy(params=params, obs_norm=stats, config=cfg, act=make_act(cfg),
                             update=meta.get("update"), path=p,

@@ -80,7 +80,6 @@ from jax.sharding import PartitionSpec as P
 from jaxrace.env import drivers
 from jaxrace.env.core import EnvParams, RaceEnv, Randomization
 from jaxrace.env.wrappers import VecEnv
-from jaxrace.observation import layout as OL
 from jaxrace.train.config import Config, HyperParams
 from jaxrace.train.networks import make_dist
 from jaxrace.train.policy import (
@@ -427,7 +426,7 @@ class PPO:
         cfg = self.cfg
         hp = HyperParams.from_config(cfg) if hparams is None else hparams
         k_net, k_env, k_opp, k_state = jax.random.split(key, 4)
-        params = self.net.init(k_net, jnp.zeros((1, OL.OBS_SIZE), jnp.float32))
+        params = self.net.init(k_net, jnp.zeros((1, self.env.obs_size), jnp.float32))
         opt_state = self.tx.init(params)
         # A zeroed env state flagged done: the first rollout step resets every env (an invalid,
         # masked transition), so no separate reset program has to be compiled.
@@ -440,7 +439,7 @@ class PPO:
             stack = lambda t: jax.tree.map(
                 lambda x: jnp.broadcast_to(x, (cfg.pool_size,) + x.shape), t)
             pool_params = stack(params)
-            pool_norm = stack(RunningStats.create())
+            pool_norm = stack(RunningStats.create(self.env.obs_size))
         speed, offset, ftg = self._draw_scripted(k_speed)
         opp = OpponentState(
             pool_params=pool_params, pool_norm=pool_norm, pool_count=jnp.ones((), jnp.int32),
@@ -448,7 +447,7 @@ class PPO:
         tracks = track_ids = None
         if self.pool is not None:
             tracks, track_ids = self.tracks, jnp.asarray(self._active_ids)
-        return TrainState(params=params, opt_state=opt_state, obs_norm=RunningStats.create(),
+        return TrainState(params=params, opt_state=opt_state, obs_norm=RunningStats.create(self.env.obs_size),
                           env_state=env_state, opp=opp, key=k_state,
                           update=jnp.zeros((), jnp.int32), hparams=hp, tracks=tracks,
                           track_ids=track_ids)
@@ -602,7 +601,7 @@ class PPO:
             cnt = cnt + live.sum() * self.A
             return (env_state2, opp, s1, s2, cnt), (tr, self._episode_sums(info, done, env_state2))
 
-        z = jnp.zeros((OL.OBS_SIZE,), jnp.float32)
+        z = jnp.zeros((self.env.obs_size,), jnp.float32)
         (env_state, opp, s1, s2, cnt), (traj, ep) = jax.lax.scan(
             step, (ts.env_state, ts.opp, z, z, jnp.zeros((), jnp.float32)),
             jax.random.split(key, cfg.num_steps))
