@@ -103,3 +103,28 @@ def test_script_reports_the_passable_stretches_of_a_shipped_track(capsys):
     with pytest.raises(SystemExit):
         mod.main(["lab_loop", "--opponent-speed", "0"])
     assert "--opponent-speed must be > 0" in capsys.readouterr().err
+
+
+def test_side_room_equals_the_march_over_every_step():
+    """The skipping march returns what sampling every multiple of `step` returns, also past
+    one-cell walls and specks (a random map, its distance field, rays in all directions)."""
+    from scipy.ndimage import map_coordinates
+
+    from jaxrace.tracks.maps import distance_field
+
+    rng = np.random.default_rng(0)
+    free = rng.random((120, 160)) > 0.02  # scattered one-cell specks
+    free[60, 20:140] = False  # a one-cell wall
+    free[[0, -1], :] = free[:, [0, -1]] = False
+    m = OccupancyMap(free=free, resolution=RES, origin=(0.0, 0.0, 0.0))
+    sdf = distance_field(m)
+    xy = rng.uniform([0.2, 0.2], [3.0, 2.2], (300, 2))
+    th = rng.uniform(-np.pi, np.pi, 300)
+    nrm = np.stack([np.cos(th), np.sin(th)], 1)
+    want = np.full(300, 1.5)
+    open_ = np.ones(300, bool)
+    for r in np.arange(0.0, 1.5, 0.01):
+        cr = m.world_to_cell(xy + r * nrm) - 0.5
+        hit = open_ & (map_coordinates(sdf, [cr[:, 1], cr[:, 0]], order=1, mode="nearest") <= 0)
+        want[hit], open_ = r, open_ & ~hit
+    np.testing.assert_array_equal(side_room(sdf, m.world_to_cell, xy, nrm, reach=1.5), want)

@@ -92,7 +92,8 @@ class RaceVectorEnv(VectorEnv):
             drv = drivers.parse_driver(opponent)
             self._opp_fn = None
         self.opponent = opponent
-        self.single_observation_space = spaces.Box(-np.inf, np.inf, (self.env.obs_size,), np.float32)
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, (self.env.obs_size,),
+                                                   np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)

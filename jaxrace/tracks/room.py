@@ -13,27 +13,36 @@ from scipy.ndimage import map_coordinates
 __all__ = ["MAX_REACH", "line_room", "side_room"]
 
 MAX_REACH = 5.0  # m, farthest wall distance marched (wider counts as this)
+_LIPSCHITZ = 1.5  # bound on the bilinear distance field's change per m (sqrt(2), with margin)
 
 
 def side_room(sdf: np.ndarray, world_to_cell, xy: np.ndarray, normal: np.ndarray,
               step: float = 0.01, reach: float = MAX_REACH) -> np.ndarray:
     """Free distance (m) from each point `xy` (N, 2) to the wall along `normal` (N, 2, unit):
-    the first distance where the bilinear distance field `sdf` (H, W; m, > 0 free, cell
-    centres at +0.5) reaches 0, capped at `reach` (m)."""
+    the first of the distances 0, step, 2 step, ... below `reach` where the bilinear distance
+    field `sdf` (H, W; m, > 0 free, cell centres at +0.5) is <= 0; `reach` (m) where none is.
+
+    The march skips every grid distance the field proves free: the bilinear interpolation of a
+    distance field changes by at most sqrt(2) per m, so no wall lies within v / sqrt(2) of a
+    point reading v. It returns what a march over every multiple of `step` returns, in a
+    handful of samples per point instead of up to reach / step."""
     if step <= 0:
         raise ValueError(f"step must be > 0 m, got {step}")
     if reach <= 0:
         raise ValueError(f"reach must be > 0 m, got {reach}")
+    n_grid = len(np.arange(0.0, reach, step))
     out = np.full(len(xy), float(reach))
-    open_ = np.ones(len(xy), bool)
-    for r in np.arange(0.0, reach, step):
-        cr = world_to_cell(xy + r * normal) - 0.5
+    k = np.zeros(len(xy), np.int64)  # grid index of each point's next sample
+    live = np.flatnonzero(k < n_grid)
+    while live.size:
+        r = k[live] * step
+        cr = world_to_cell(xy[live] + r[:, None] * normal[live]) - 0.5
         v = map_coordinates(sdf, [cr[:, 1], cr[:, 0]], order=1, mode="nearest")
-        hit = open_ & (v <= 0.0)
-        out[hit] = r
-        open_ &= ~hit
-        if not open_.any():
-            break
+        hit = v <= 0.0
+        out[live[hit]] = r[hit]
+        go = live[~hit]
+        k[go] += np.maximum(np.floor(v[~hit] / (_LIPSCHITZ * step)).astype(np.int64), 1)
+        live = go[k[go] < n_grid]
     return out
 
 
