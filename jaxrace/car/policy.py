@@ -311,10 +311,11 @@ def _check_meta(meta: dict) -> None:
     if not isinstance(lay, dict):
         raise PolicyFormatError("missing obs_layout")
     version = lay.get("obs_version")
-    if isinstance(version, bool) or version not in OL.VERSIONS:
-        raise PolicyFormatError(f"the policy was trained on observation layout version "
-                                f"{version!r}, this jaxrace builds versions "
-                                f"{', '.join(map(str, OL.VERSIONS))}: its inputs would not match")
+    try:
+        OL.check_version(version)
+    except ValueError as e:
+        raise PolicyFormatError(f"the policy was trained on an {e}: its inputs would not "
+                                "match") from None
     want = OL.layout_dict(version)
     diff = {k: (lay.get(k), want[k]) for k in want if lay.get(k) != want[k]}
     if diff:

@@ -39,7 +39,6 @@ y is read from its y, and the ego and opponent waypoint blocks are both in the e
 OBS_VERSION = 1  # the default layout (the paper's 162 inputs)
 OBS_SIZE = 162  # its size
 VERSIONS = (1, 2)  # layouts this code builds
-SIZES = {1: 162, 2: 182}
 
 # LiDAR
 NUM_BEAMS_FULL = 1080  # beams of the raw scan
@@ -76,6 +75,7 @@ OPP_WPTS = (139, 159)
 PREV_ACTION = (159, 161)
 RACE_GAP = (161, 162)
 ROOM = (162, 182)  # version 2
+SIZES = {1: OBS_SIZE, 2: ROOM[1]}  # observation length of each version
 
 SLOTS = {
     "scan": SCAN,

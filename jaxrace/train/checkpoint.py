@@ -156,10 +156,11 @@ def load_meta(directory) -> dict:
     ov = meta.get("obs_version")
     saved = meta.get("config")
     cv = saved.get("obs_version", 1) if isinstance(saved, dict) else 1  # v1 configs lack it
-    if isinstance(ov, bool) or ov not in OL.VERSIONS:
-        raise CheckpointError(f"checkpoint {directory} was trained on observation layout "
-                              f"version {ov!r}; this jaxrace builds versions "
-                              f"{', '.join(map(str, OL.VERSIONS))}: its inputs would not match")
+    try:
+        OL.check_version(ov)
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint {directory} was trained on an {e}: its inputs "
+                              "would not match") from None
     if ov != cv:
         raise CheckpointError(f"checkpoint {directory}: meta.json says observation layout "
                               f"{ov} but its config says {cv}")

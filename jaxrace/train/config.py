@@ -227,8 +227,10 @@ class Config:
             err(f"hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
         from jaxrace.observation import layout as OL
 
-        if isinstance(self.obs_version, bool) or self.obs_version not in OL.VERSIONS:
-            err(f"obs_version must be one of {OL.VERSIONS}, got {self.obs_version!r}")
+        try:
+            OL.check_version(self.obs_version)
+        except ValueError as e:
+            err(f"obs_version: {e}")
         if self.opponent_state not in ("true", "estimated"):
             err(f"opponent_state must be 'true' or 'estimated', got {self.opponent_state!r}")
         from jaxrace.sim.lidar import BACKENDS
