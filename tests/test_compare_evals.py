@@ -47,6 +47,9 @@ def test_refuses_reports_that_cannot_be_compared():
     with pytest.raises(CompareError, match="different opponents"):
         compare_reports({"a": [a], "b": [_report(_row("n1", 1.0, 0.2, 0.1,
                                                       opponent="pure_pursuit:2.0"))]})
+    with pytest.raises(CompareError, match="start their races differently"):
+        compare_reports({"a": [a], "b": [dict(_report(_row("n1", 1.0, 0.2, 0.1)),
+                                              start_alongside_m=[0.1, 1.5])]})
     with pytest.raises(CompareError, match="no track in common"):
         compare_reports({"a": [a], "b": [_report(_row("n9", 1.0, 0.2, 0.1))]})
     with pytest.raises(CompareError, match="no policy rows"):

@@ -3,7 +3,7 @@
     jaxrace-evaluate RUN|CHECKPOINT|none [--episodes 200] [--opponent pure_pursuit:1.5 ...]
         [--track NAME|PATH ...] [--solo-episodes 32] [--max-time S] [--stochastic]
         [--opponent-state true|estimated] [--estimated-episodes 20] [--baselines]
-        [--start-gap 2 8] [--seed 0] [--out DIR] [--no-pictures] [--no-progress] [--debug]
+        [--start-gap 2 8] [--start-alongside 0.1 1.5] [--seed 0] [--out DIR] [--no-pictures] [--no-progress] [--debug]
         [--pool N [--heldout]] [--train-pool N] [--pool-families F ...] [--pool-width LO HI] [--shipped]
         [--shared-tracks [DIR]]
 
@@ -99,6 +99,10 @@ def parse_args(argv=None):
                     help="s per race episode (default: the policy's training max_time)")
     ap.add_argument("--start-gap", type=float, nargs=2, default=(2.0, 8.0), metavar=("MIN", "MAX"),
                     help="m, opponent's head start along the raceline")
+    ap.add_argument("--start-alongside", type=float, nargs=2, default=None,
+                    metavar=("MIN", "MAX"),
+                    help="m: start every race with the opponent MIN-MAX m ahead on the raceline "
+                         "and the ego beside it, a pass half made (does it finish the pass?)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="output dir (default: eval_<run name>)")
     ap.add_argument("--no-pictures", action="store_true")
@@ -290,7 +294,8 @@ def main(argv=None) -> int:
                                             solo_keys=solo_keys, max_time=args.max_time,
                                             start_gap=args.start_gap,
                                             stochastic=args.stochastic, reference_cache=cache,
-                                            return_record=True)
+                                            return_record=True,
+                                            start_alongside=args.start_alongside)
                 recs[drv.label] = rec
                 rows.append(dict(track=td.name, opponent=spec, label=drv.label,
                                  **info[spec_t], **row,
@@ -310,6 +315,7 @@ def main(argv=None) -> int:
                 else:
                     envf, envpf = E.eval_env(ts, cfg, scan_mode="full", max_time=args.max_time,
                                              start_gap=args.start_gap, sensor_noise=True,
+                                             start_alongside=args.start_alongside,
                                              lidar_noise_std=0.01, lidar_offset=0.05)
                     ke = keys[:args.estimated_episodes]
                     cdt = E.control_dt(envf, envpf)
@@ -329,7 +335,8 @@ def main(argv=None) -> int:
             tag = f"{td.name}_{spec.replace(':', '').replace('.', 'p')}"
             pics = {"track": td.name, "opponent": spec, "driver": main_drv.label}
             envf, envpf = E.eval_env(ts, cfg, scan_mode="full", max_time=args.max_time,
-                                     start_gap=args.start_gap)
+                                     start_gap=args.start_gap,
+                                     start_alongside=args.start_alongside)
             idx = pick_episode(recs[main_drv.label])
             _, trace = E.make_trace(envf, envpf, main_drv, opp, policy, args.stochastic)(
                 pp, keys[idx])
@@ -364,7 +371,10 @@ def main(argv=None) -> int:
            "solo_episodes": args.solo_episodes, "max_time_s": head.get("max_time_s"),
            "horizon": horizon, "stochastic": args.stochastic,
            "action_std": policy.action_std if policy else None,
-           "start_gap_m": list(args.start_gap), "seed": args.seed, "tracks": tracks,
+           "start_gap_m": list(args.start_gap),
+           "start_alongside_m": None if args.start_alongside is None else list(
+               args.start_alongside),
+           "seed": args.seed, "tracks": tracks,
            "opponents": args.opp_specs, "nonfinite_actions_flag": flag, "rows": rows,
            "closed_loop": est_rows, "pictures": pictures, "total_s": round(total, 1),
            "width_bands": E.band_summary(rows, E.WIDTH_BANDS, "width_m"),
@@ -405,6 +415,10 @@ def write_markdown(path: Path, doc: dict) -> None:
              (f"- {doc['episodes']} race episodes per row, {doc['max_time_s']:g} s each "
               f"(horizon: {doc['horizon']}), opponent starts {doc['start_gap_m'][0]:g}-"
               f"{doc['start_gap_m'][1]:g} m ahead, seed {doc['seed']}; {mode} policy actions"),
+             *([f"- passes half made: the opponent {doc['start_alongside_m'][0]:g}-"
+                f"{doc['start_alongside_m'][1]:g} m ahead on the raceline, the ego beside it "
+                "(the gap above only where a track has no room beside)"]
+               if doc.get("start_alongside_m") else []),
              f"- solo and reference laps: {doc['solo_episodes']} episodes per track"]
     if doc.get("action_std"):
         lines.append("- learned action std (steer, speed): "

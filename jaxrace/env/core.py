@@ -168,6 +168,10 @@ class EnvParams:
     overtake_gap: Any = 3.0  # m: the overtake term is linear within +- this gap
     start_gap: Any = (1.0, 10.0)  # m, opponent's head start along the raceline
     start_swap_prob: Any = 0.5
+    # chance (2 cars) that an episode starts with a pass half made: the leader on the raceline
+    # `start_alongside_gap` m ahead, the other car beside it on the side with room (training only)
+    start_alongside_prob: Any = 0.0
+    start_alongside_gap: Any = (0.0, 1.5)  # m, the leader's head start in such a start
     start_lateral: Any = 0.2  # m, uniform lateral jitter
     start_heading: Any = 0.1  # rad, uniform heading jitter
     start_speed: Any = 0.0  # m/s
@@ -256,6 +260,7 @@ class RaceEnv:
                                  ("steer_max", 0.0, True), ("speed_min", 0.0, False),
                                  ("speed_max", 0.0, True), ("overtake_gap", 0.0, True),
                                  ("start_swap_prob", 0.0, False), ("start_lateral", 0.0, False),
+                                 ("start_alongside_prob", 0.0, False),
                                  ("start_heading", 0.0, False), ("lidar_noise_std", 0.0, False)):
             v = concrete(getattr(params, name))
             if v is None:
@@ -271,6 +276,16 @@ class RaceEnv:
         if gap is not None and (np.any(gap < 0) or np.any(gap[..., 1] < gap[..., 0])):
             raise ValueError(f"EnvParams.start_gap must be a range (lo, hi) with 0 <= lo <= hi, "
                              f"got {gap}")
+        p_al = concrete(params.start_alongside_prob)
+        if p_al is not None and np.any(p_al > 1):
+            raise ValueError(f"EnvParams.start_alongside_prob must be in [0, 1], got {p_al}")
+        if p_al is not None and np.any(p_al > 0) and self.num_agents != 2:
+            raise ValueError("EnvParams.start_alongside_prob needs num_agents == 2, got "
+                             f"{self.num_agents}")
+        gap = concrete(params.start_alongside_gap)
+        if gap is not None and (np.any(gap < 0) or np.any(gap[..., 1] < gap[..., 0])):
+            raise ValueError("EnvParams.start_alongside_gap must be a range (lo, hi) with "
+                             f"0 <= lo <= hi, got {gap}")
         r = params.randomization
         noise = [params.lidar_noise_std, r.lidar_noise_std, r.lidar_dropout, r.odom_noise_std]
         if not self.config.sensor_noise and any(
@@ -321,8 +336,20 @@ class RaceEnv:
                                                   .astype(jnp.int32) % ts.num_points] - 0.4, 0.0)
         lat = jax.random.uniform(k_lat, (a,), minval=-1.0, maxval=1.0) * params.start_lateral
         lat = jnp.clip(lat, -room, room)
+        head = jax.random.uniform(k_head, (a,), minval=-1.0, maxval=1.0) * params.start_heading
+        if a == 2:  # a pass half made (a fold of the key: the other draws are unchanged)
+            use, s0_al, gap_al, side_lat = self._alongside(jax.random.fold_in(key, 11), params,
+                                                           track_id)
+            trailer = jnp.where(swap, 1, 0)
+            ahead = jnp.arange(a) != trailer
+            race0 = jnp.where(use, s0_al + jnp.where(ahead, gap_al, 0.0), race0)
+            s = race0 % length
+            xy = jnp.where(use, line_points_at(jnp, line, length, s), xy)
+            psi = jnp.where(use, line_heading_at(jnp, line, length, s), psi)
+            lat = jnp.where(use, jnp.where(ahead, 0.0, side_lat), lat)
+            head = jnp.where(use, 0.0, head)
         xy = xy + lat[:, None] * jnp.stack([-jnp.sin(psi), jnp.cos(psi)], -1)
-        yaw = psi + jax.random.uniform(k_head, (a,), minval=-1.0, maxval=1.0) * params.start_heading
+        yaw = psi + head
         pose = jnp.concatenate([xy, yaw[:, None]], -1)
         vehicle, delay, noise, dropout, odom = self._randomize(k_dr, params)
         cars = jax.vmap(lambda p, d: dynamics.reset_state(p, d))(pose, delay)
@@ -345,6 +372,45 @@ class RaceEnv:
             opp_track=(estimated.init_track(a, self.config.estimator_config)
                        if self.config.opponent_state == "estimated" else None),
         )
+
+    _ALONGSIDE_TRIES = 8  # start points tried for a start beside the leader (fixed budget)
+    _ALONGSIDE_CLEARANCE = 0.05  # m, to the leader's side and to the wall
+
+    def _alongside(self, key, params: EnvParams, track_id):
+        """A start beside the leader, drawn with probability params.start_alongside_prob:
+        (use, trailer's s0 (m), leader's head start (m), trailer's lateral offset (m, + left)).
+
+        The trailer sits beside the raceline on the side with more room, centred in the space
+        between the leader's side and the wall. Up to `_ALONGSIDE_TRIES` points are drawn; the
+        first where the car, grown by the clearance, touches no wall is used (`use` is False, the normal start, when none has).
+        """
+        ts = params.tracks
+        n, length = ts.num_points, ts.length[track_id]
+        k_use, k_s, k_gap = jax.random.split(key, 3)
+        s0 = jax.random.uniform(k_s, (self._ALONGSIDE_TRIES,), maxval=length)
+        g = params.start_alongside_gap
+        gap = jax.random.uniform(k_gap, (self._ALONGSIDE_TRIES,), minval=g[0], maxval=g[1])
+        idx = jnp.round(s0 / (length / n)).astype(jnp.int32) % n
+        room = ts.line_room[track_id][idx]  # (K, 2) [left, right] m
+        v, c = params.vehicle, self._ALONGSIDE_CLEARANCE
+        left = room[:, 0] >= room[:, 1]
+        free = jnp.max(room, axis=1)
+        # overlapping lengthwise: clear of the leader's side; else anywhere off its line
+        inner = jnp.where(gap < v.length + c, v.width + c, 0.0)
+        fits = free - 0.5 * v.width - c >= inner
+        d = jnp.where(left, 1.0, -1.0) * 0.5 * (inner + free - 0.5 * v.width - c)
+        # the room is the normal's at one point: test the whole body (curves bring walls closer)
+        line = ts.line_xy[track_id]
+        psi = line_heading_at(jnp, line, length, s0)
+        xy = line_points_at(jnp, line, length, s0) + d[:, None] * jnp.stack(
+            [-jnp.sin(psi), jnp.cos(psi)], -1)
+        body = self._unit_points * jnp.stack([v.length + 2 * c, v.width + 2 * c])
+        hit = jax.vmap(lambda p: wall_collision(ts, track_id, p, body))(
+            jnp.concatenate([xy, psi[:, None]], -1))
+        fits = fits & ~hit
+        first = jnp.argmax(fits)
+        use = jax.random.bernoulli(k_use, params.start_alongside_prob) & jnp.any(fits)
+        return use, s0[first], gap[first], d[first]
 
     def _randomize(self, key, params: EnvParams):
         a = self.num_agents

@@ -21,7 +21,8 @@ METRICS = ("overtake_success", "collision_rate")
 
 
 class CompareError(ValueError):
-    """Reports that cannot be compared (different opponents, no common track, no rows)."""
+    """Reports that cannot be compared (different opponents or starts, no common track, no
+    rows)."""
 
 
 def _policy_rows(report: dict, name: str) -> list[dict]:
@@ -39,7 +40,7 @@ def compare_reports(groups: Mapping[str, Sequence[dict]], bands=WIDTH_BANDS,
     band mean (`band_summary`) over the tracks common to all the reports.
 
     groups: setting name -> evaluation reports (`report.json` dicts of `jaxrace-evaluate`),
-    one per training seed. Every report must race the same opponent."""
+    one per training seed. Every report must race the same opponent from the same starts."""
     if not groups or any(len(v) == 0 for v in groups.values()):
         raise CompareError("give at least one report per group")
     rows = {(g, i): _policy_rows(r, f"{g}[{i}]")
@@ -50,6 +51,11 @@ def compare_reports(groups: Mapping[str, Sequence[dict]], bands=WIDTH_BANDS,
     if bad:
         raise CompareError(f"the reports race different opponents ({sorted(map(str, first))} "
                            f"in the first; {'; '.join(bad)})")
+    starts = {(g, i): str(r.get("start_alongside_m")) for g, reps in groups.items()
+              for i, r in enumerate(reps)}
+    if len(set(starts.values())) > 1:
+        raise CompareError("the reports start their races differently (start_alongside_m: "
+                           + "; ".join(f"{g}[{i}]: {v}" for (g, i), v in starts.items()) + ")")
     common = set.intersection(*({r["track"] for r in rs} for rs in rows.values()))
     if not common:
         raise CompareError("the reports have no track in common")

@@ -5,7 +5,8 @@ estimated opponent. Metric names and definitions: the table in `jaxrace.eval.met
 
 Per track (`evaluate_track`), in the same run and from the same standing starts (same keys):
 - race episodes, the ego against the opponent starting `start_gap` m ahead (one vmapped,
-  jitted program, `make_episodes`);
+  jitted program, `make_episodes`); or, with `start_alongside` (lo, hi) m, the opponent that
+  far ahead on the raceline and the ego beside it (a pass half made: does the ego finish it?);
 - the ego alone (a one-car env of the same settings): its flying (second) and first laps;
 - the reference: the raceline driver alone (pure pursuit of the raceline at the raceline's
   speed profile clipped to the ego's speed cap), its flying lap.
@@ -126,13 +127,15 @@ def parse_opponent(spec: str):
 def eval_env(tracks, config: Config | None = None, *, num_agents: int = 2,
              scan_mode: str = "obs", max_time: float | None = None, start_gap=(2.0, 8.0),
              sensor_noise: bool = False, opponent_state: str = "true",
-             **overrides) -> tuple[RaceEnv, EnvParams]:
+             start_alongside=None, **overrides) -> tuple[RaceEnv, EnvParams]:
     """(RaceEnv, EnvParams) of the policy's training settings (`config`, default Config()):
     sub-steps, LiDAR budget, speed cap and horizon (max_time, s, overrides it); car 1 starts
     start_gap m (uniform) ahead of car 0, never swapped. opponent_state: the observation's
     opponent slots from the true states ("true", whatever the policy trained on) or from each
     car's opponent estimator ("estimated", in the env: it runs on the full scan, so scan_mode
-    is "full" then; the observation is the same either way)."""
+    is "full" then; the observation is the same either way). start_alongside: None, or (lo, hi)
+    m: every episode starts with car 1 that far ahead on the raceline and car 0 beside it
+    (EnvParams.start_alongside_prob = 1; start_gap is used where a track has no room beside)."""
     if opponent_state not in ("true", "estimated"):
         raise ValueError(f"opponent_state must be 'true' or 'estimated', got {opponent_state!r}")
     if opponent_state == "estimated":
@@ -147,6 +150,12 @@ def eval_env(tracks, config: Config | None = None, *, num_agents: int = 2,
     env = RaceEnv(env_config(cfg, num_agents=num_agents, scan_mode=scan_mode,
                              sensor_noise=sensor_noise, opponent_state=opponent_state))
     kw = dict(env_param_kwargs(cfg), max_time=mt, start_gap=g, start_swap_prob=0.0)
+    if start_alongside is not None:
+        a = tuple(float(x) for x in start_alongside)
+        if len(a) != 2 or not 0 <= a[0] <= a[1] or num_agents != 2:
+            raise ValueError(f"start_alongside must be (min, max) m with 0 <= min <= max, in a "
+                             f"two-car env, got {start_alongside} with {num_agents} cars")
+        kw.update(start_alongside_prob=1.0, start_alongside_gap=a)
     kw.update(overrides)
     return env, env.default_params(tracks, **kw)
 
@@ -353,15 +362,17 @@ def evaluate_track(tracks, track_data, ego: Driver, opp: Driver | None,
                    policy: CheckpointPolicy | None, keys, *, solo_keys=None,
                    max_time: float | None = None, start_gap=(2.0, 8.0),
                    stochastic: bool = False, reference_cache: dict | None = None,
-                   return_record: bool = False, opponent_state: str = "true"):
+                   return_record: bool = False, opponent_state: str = "true",
+                   start_alongside=None):
     """One row: race metrics of `ego` vs `opp` on one track (a one-track TrackSet and its
     TrackData), with the solo laps of `ego` and the raceline driver's reference lap on
     `solo_keys` (None: no solo / reference). reference_cache: dict to reuse references by
     (track, cap) within a run. return_record: (row, the race episodes' record).
-    opponent_state: of the race episodes (`eval_env`; the solo laps have no opponent)."""
+    opponent_state, start_alongside: of the race episodes (`eval_env`; the solo laps have no
+    opponent)."""
     cfg = policy.config if policy is not None else Config()
     env, envp = eval_env(tracks, cfg, max_time=max_time, start_gap=start_gap,
-                         opponent_state=opponent_state)
+                         opponent_state=opponent_state, start_alongside=start_alongside)
     pp = policy.pparams if policy is not None else None
     rec = make_episodes(env, envp, ego, opp, policy, stochastic)(pp, keys)
     row = M.summarize(rec, control_dt(env, envp))
@@ -510,12 +521,13 @@ def evaluate(policy: CheckpointPolicy | None, tracks: Sequence[str] | None = Non
              ego: Driver | None = None, opponent: str = "pure_pursuit:1.5", episodes: int = 200,
              solo_episodes: int | None = 32, max_time: float | None = None,
              start_gap=(2.0, 8.0), seed: int = 0, stochastic: bool = False,
-             opponent_state: str = "true") -> dict:
+             opponent_state: str = "true", start_alongside=None) -> dict:
     """Evaluate `policy` (or the scripted `ego`) on each track against `opponent`.
 
     tracks: names / map yamls (default: the policy's training tracks). solo_episodes: episodes
     of the solo and reference laps (None or 0: skip them). opponent_state: "true" or
     "estimated" opponent slots in the race episodes (`eval_env`; same seed: same episodes).
+    start_alongside: None, or (lo, hi) m: passes half made (`eval_env`).
     Returns the pooled metrics (episode-weighted over tracks) with `per_track` rows (each with
     its own reference), `action_std`, `stochastic`, `opponent_state`, `max_time_s` and
     `horizon` (where it came from).
@@ -540,12 +552,14 @@ def evaluate(policy: CheckpointPolicy | None, tracks: Sequence[str] | None = Non
         ts, data = load_trackset([name])
         row = evaluate_track(ts, data[0], ego, opp, policy, keys, solo_keys=solo_keys,
                              max_time=max_time, start_gap=start_gap, stochastic=stochastic,
-                             reference_cache=cache, opponent_state=opponent_state)
+                             reference_cache=cache, opponent_state=opponent_state,
+                             start_alongside=start_alongside)
         rows.append(dict(track=data[0].name, opponent=opponent, label=ego.label,
                          **track_row_info(data[0], resolve_track(name), trained), **row))
     out = pool_rows(rows)
     out.update(opponent=opponent, label=ego.label, stochastic=bool(stochastic),
                opponent_state=opponent_state,
+               start_alongside_m=None if start_alongside is None else list(start_alongside),
                horizon="set" if max_time is not None else (
                    "policy training (Config.max_time)" if policy is not None else "default"),
                action_std=policy.action_std if policy is not None else None,

@@ -61,6 +61,10 @@ class Config:
     start_gap: tuple[float, float] = (1.0, 10.0)  # m, range of the second car's head start
     start_swap_prob: float = 0.5  # chance the cars swap start slots (self-play / pool envs)
     pursuit_swap_prob: float = 0.0  # the same in scripted-opponent envs (0: learner starts behind)
+    # chance an episode starts with a pass half made: the car behind beside the leader, which
+    # is start_alongside_gap m ahead on the raceline (passing practice; evaluation never does)
+    start_alongside_prob: float = 0.0
+    start_alongside_gap: tuple[float, float] = (0.0, 1.5)
     # the observation's opponent slots: "true" states, or "estimated" by each car's opponent
     # estimator in the env (the car's own code; trains on the full 1080-beam scan, slower)
     opponent_state: str = "true"
@@ -155,8 +159,9 @@ class Config:
             object.__setattr__(self, "track", (self.track,))
         if isinstance(self.track_pool_families, str):
             object.__setattr__(self, "track_pool_families", (self.track_pool_families,))
-        for name in ("start_gap", "opp_speed", "hidden", "track", "track_pool_families", "track_pool_width",
-                     "dr_mu", "dr_mass", "dr_lidar_noise", "dr_lidar_dropout"):
+        for name in ("start_gap", "start_alongside_gap", "opp_speed", "hidden", "track",
+                     "track_pool_families", "track_pool_width", "dr_mu", "dr_mass",
+                     "dr_lidar_noise", "dr_lidar_dropout"):
             v = getattr(self, name)
             if isinstance(v, list):
                 object.__setattr__(self, name, tuple(v))
@@ -190,8 +195,8 @@ class Config:
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
                 err(f"{k} must be a number >= 0, got {v!r}")
-        for k in ("start_swap_prob", "pursuit_swap_prob", "pursuit_frac", "pool_frac",
-                  "gae_lambda", "opp_ftg_prob", "opp_offset_prob"):
+        for k in ("start_swap_prob", "pursuit_swap_prob", "start_alongside_prob", "pursuit_frac",
+                  "pool_frac", "gae_lambda", "opp_ftg_prob", "opp_offset_prob"):
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                 err(f"{k} must be in [0, 1], got {v!r}")
@@ -206,7 +211,9 @@ class Config:
                 f"{self.pool_frac}")
         if self.num_agents < 2 and (self.pursuit_frac > 0 or self.pool_frac > 0):
             err("pursuit_frac / pool_frac need num_agents >= 2 (an opponent to drive)")
-        for k in ("start_gap", "opp_speed"):
+        if self.num_agents != 2 and self.start_alongside_prob > 0:
+            err("start_alongside_prob needs num_agents == 2 (a leader to start beside)")
+        for k in ("start_gap", "start_alongside_gap", "opp_speed"):
             v = getattr(self, k)
             if len(v) != 2 or not 0.0 <= v[0] <= v[1]:
                 err(f"{k} must be a pair (lo, hi) with 0 <= lo <= hi, got {v!r}")

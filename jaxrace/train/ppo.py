@@ -287,6 +287,8 @@ class PPO:
                             odom_noise_std=float(cfg.dr_odom_noise))
         self.base_params = self.env.default_params(tracks, **dict(
             env_param_kwargs(cfg), randomization=rnd,
+            start_alongside_prob=float(cfg.start_alongside_prob),
+            start_alongside_gap=tuple(float(g) for g in cfg.start_alongside_gap),
             start_swap_prob=jnp.asarray(swap) if per_env_swap else float(swap[0])))
         axes = None
         if per_env_swap:
