@@ -3,7 +3,8 @@
     jaxrace-evaluate RUN|CHECKPOINT|none [--episodes 200] [--opponent pure_pursuit:1.5 ...]
         [--track NAME|PATH ...] [--solo-episodes 32] [--max-time S] [--stochastic]
         [--opponent-state true|estimated] [--estimated-episodes 20] [--baselines]
-        [--start-gap 2 8] [--start-alongside 0.1 1.5] [--seed 0] [--out DIR] [--no-pictures] [--no-progress] [--debug]
+        [--start-gap 2 8] [--start-alongside 0.1 1.5] [--seed 0] [--out DIR] [--no-pictures]
+        [--no-progress] [--debug]
         [--pool N [--heldout]] [--train-pool N] [--pool-families F ...] [--pool-width LO HI] [--shipped]
         [--shared-tracks [DIR]]
 
@@ -102,7 +103,8 @@ def parse_args(argv=None):
     ap.add_argument("--start-alongside", type=float, nargs=2, default=None,
                     metavar=("MIN", "MAX"),
                     help="m: start every race with the opponent MIN-MAX m ahead on the raceline "
-                         "and the ego beside it, a pass half made (does it finish the pass?)")
+                         "and the ego beside it, a pass half made (does it finish the pass?); "
+                         "MIN > 0 keeps the ego behind at the start, as a success needs")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="output dir (default: eval_<run name>)")
     ap.add_argument("--no-pictures", action="store_true")

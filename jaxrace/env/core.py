@@ -382,7 +382,8 @@ class RaceEnv:
 
         The trailer sits beside the raceline on the side with more room, centred in the space
         between the leader's side and the wall. Up to `_ALONGSIDE_TRIES` points are drawn; the
-        first where the car, grown by the clearance, touches no wall is used (`use` is False, the normal start, when none has).
+        first where the car, grown by the clearance, touches no wall is used (`use` is False,
+        the normal start, when none does).
         """
         ts = params.tracks
         n, length = ts.num_points, ts.length[track_id]
