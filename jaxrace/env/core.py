@@ -36,7 +36,7 @@ from flax import struct
 from jaxrace.env import estimated
 from jaxrace.geometry import wrap_angle
 from jaxrace.observation import layout as OL
-from jaxrace.observation.builder import build_observation, line_heading_at, line_points_at, project
+from jaxrace.observation.builder import beside_line, build_observation, line_heading_at, project
 from jaxrace.perception.estimator import EstimatorConfig
 from jaxrace.sim import dynamics, lidar
 from jaxrace.sim.collision import footprint_points, pairwise_collisions, wall_collision
@@ -329,8 +329,6 @@ class RaceEnv:
         race0 = s0 + offs  # (A,) unwrapped start positions
         s = race0 % length
         line = ts.line_xy[track_id]
-        xy = line_points_at(jnp, line, length, s)
-        psi = line_heading_at(jnp, line, length, s)
         # lateral jitter, kept clear of the wall (the raceline may run close to it)
         room = jnp.maximum(ts.line_width[track_id][jnp.round(s / (length / ts.num_points))
                                                   .astype(jnp.int32) % ts.num_points] - 0.4, 0.0)
@@ -344,11 +342,9 @@ class RaceEnv:
             ahead = jnp.arange(a) != trailer
             race0 = jnp.where(use, s0_al + jnp.where(ahead, gap_al, 0.0), race0)
             s = race0 % length
-            xy = jnp.where(use, line_points_at(jnp, line, length, s), xy)
-            psi = jnp.where(use, line_heading_at(jnp, line, length, s), psi)
             lat = jnp.where(use, jnp.where(ahead, 0.0, side_lat), lat)
             head = jnp.where(use, 0.0, head)
-        xy = xy + lat[:, None] * jnp.stack([-jnp.sin(psi), jnp.cos(psi)], -1)
+        xy, psi = beside_line(jnp, line, length, s, lat)
         yaw = psi + head
         pose = jnp.concatenate([xy, yaw[:, None]], -1)
         vehicle, delay, noise, dropout, odom = self._randomize(k_dr, params)
@@ -401,10 +397,7 @@ class RaceEnv:
         fits = free - 0.5 * v.width - c >= inner
         d = jnp.where(left, 1.0, -1.0) * 0.5 * (inner + free - 0.5 * v.width - c)
         # the room is the normal's at one point: test the whole body (curves bring walls closer)
-        line = ts.line_xy[track_id]
-        psi = line_heading_at(jnp, line, length, s0)
-        xy = line_points_at(jnp, line, length, s0) + d[:, None] * jnp.stack(
-            [-jnp.sin(psi), jnp.cos(psi)], -1)
+        xy, psi = beside_line(jnp, ts.line_xy[track_id], length, s0, d)
         body = self._unit_points * jnp.stack([v.length + 2 * c, v.width + 2 * c])
         hit = jax.vmap(lambda p: wall_collision(ts, track_id, p, body))(
             jnp.concatenate([xy, psi[:, None]], -1))

@@ -14,7 +14,8 @@ import math
 from jaxrace.geometry import rotate, to_local, wrap_angle
 from jaxrace.observation import layout as L
 
-__all__ = ["build_observation", "clean_scan", "line_heading_at", "line_points_at", "project"]
+__all__ = ["beside_line", "build_observation", "clean_scan", "line_heading_at", "line_points_at",
+           "project"]
 
 
 def project(xp, line_xy, length, xy, center=None, window: int | None = None):
@@ -81,6 +82,14 @@ def line_heading_at(xp, line_xy, length, s):
     ds = length / line_xy.shape[0]
     d = line_points_at(xp, line_xy, length, s + ds) - line_points_at(xp, line_xy, length, s - ds)
     return xp.arctan2(d[..., 1], d[..., 0])
+
+
+def beside_line(xp, line_xy, length, s, lat):
+    """(points (..., 2), line heading (...) rad) `lat` m left (+) of the line at arc lengths s,
+    along the line's normal; the lateral error `project` measures."""
+    psi = line_heading_at(xp, line_xy, length, s)
+    p = line_points_at(xp, line_xy, length, s)
+    return p + lat[..., None] * xp.stack([-xp.sin(psi), xp.cos(psi)], -1), psi
 
 
 def clean_scan(xp, ranges, clip: float = L.RANGE_CLIP):

@@ -222,15 +222,13 @@ def safe_offset(state, tracks, offset):
     walls: `offset` scaled by clip((d - c) / c, 0, 1), d the distance field (m) at the point
     `offset` m beside the raceline at each car's arc length, c = OFFSET_CLEARANCE (0 at the
     wall, the full offset from 2c of free room)."""
-    from jaxrace.observation.builder import line_heading_at, line_points_at
+    from jaxrace.observation.builder import beside_line
     from jaxrace.tracks.registry import distance_at
 
     line = tracks.line_xy[state.track_id]
     length = tracks.length[state.track_id]
-    p = line_points_at(jnp, line, length, state.s)
-    psi = line_heading_at(jnp, line, length, state.s)
     off = jnp.broadcast_to(offset, state.s.shape)
-    q = p + off[:, None] * jnp.stack([-jnp.sin(psi), jnp.cos(psi)], -1)
+    q, _ = beside_line(jnp, line, length, state.s, off)
     d = distance_at(tracks, state.track_id, q)
     c = OFFSET_CLEARANCE
     return off * jnp.clip((d - c) / c, 0.0, 1.0)
