@@ -280,6 +280,7 @@ def test_actions_shape_and_dtype_are_checked():
     ({"max_time": -1.0}, "max_time"),
     ({"speed_max": float("inf")}, "speed_max"),
     ({"start_gap": (5.0, 1.0)}, "start_gap"),
+    ({"start_swap_prob": 1.5}, "start_swap_prob"),
 ])
 def test_default_params_validates_every_field(override, field):
     env = RaceEnv(EnvConfig())

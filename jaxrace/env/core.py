@@ -272,20 +272,19 @@ class RaceEnv:
         lo_hi = [concrete(params.speed_min), concrete(params.speed_max)]
         if all(x is not None for x in lo_hi) and np.any(lo_hi[1] <= lo_hi[0]):
             raise ValueError("EnvParams.speed_max must be greater than speed_min")
-        gap = concrete(params.start_gap)
-        if gap is not None and (np.any(gap < 0) or np.any(gap[..., 1] < gap[..., 0])):
-            raise ValueError(f"EnvParams.start_gap must be a range (lo, hi) with 0 <= lo <= hi, "
-                             f"got {gap}")
+        for name in ("start_gap", "start_alongside_gap"):
+            gap = concrete(getattr(params, name))
+            if gap is not None and (np.any(gap < 0) or np.any(gap[..., 1] < gap[..., 0])):
+                raise ValueError(f"EnvParams.{name} must be a range (lo, hi) with "
+                                 f"0 <= lo <= hi, got {gap}")
+        for name in ("start_swap_prob", "start_alongside_prob"):
+            v = concrete(getattr(params, name))
+            if v is not None and np.any(v > 1):
+                raise ValueError(f"EnvParams.{name} must be in [0, 1], got {v}")
         p_al = concrete(params.start_alongside_prob)
-        if p_al is not None and np.any(p_al > 1):
-            raise ValueError(f"EnvParams.start_alongside_prob must be in [0, 1], got {p_al}")
         if p_al is not None and np.any(p_al > 0) and self.num_agents != 2:
             raise ValueError("EnvParams.start_alongside_prob needs num_agents == 2, got "
                              f"{self.num_agents}")
-        gap = concrete(params.start_alongside_gap)
-        if gap is not None and (np.any(gap < 0) or np.any(gap[..., 1] < gap[..., 0])):
-            raise ValueError("EnvParams.start_alongside_gap must be a range (lo, hi) with "
-                             f"0 <= lo <= hi, got {gap}")
         r = params.randomization
         noise = [params.lidar_noise_std, r.lidar_noise_std, r.lidar_dropout, r.odom_noise_std]
         if not self.config.sensor_noise and any(
