@@ -152,9 +152,8 @@ def eval_env(tracks, config: Config | None = None, *, num_agents: int = 2,
     kw = dict(env_param_kwargs(cfg), max_time=mt, start_gap=g, start_swap_prob=0.0)
     if start_alongside is not None:
         a = tuple(float(x) for x in start_alongside)
-        if len(a) != 2 or not 0 <= a[0] <= a[1] or num_agents != 2:
-            raise ValueError(f"start_alongside must be (min, max) m with 0 <= min <= max, in a "
-                             f"two-car env, got {start_alongside} with {num_agents} cars")
+        if len(a) != 2:  # the range and the two cars are checked with the params
+            raise ValueError(f"start_alongside must be (min, max) m, got {start_alongside}")
         kw.update(start_alongside_prob=1.0, start_alongside_gap=a)
     kw.update(overrides)
     return env, env.default_params(tracks, **kw)
