@@ -2,7 +2,7 @@
 
     jaxrace-evaluate RUN|CHECKPOINT|none [--episodes 200] [--opponent pure_pursuit:1.5 ...]
         [--track NAME|PATH ...] [--solo-episodes 32] [--max-time S] [--stochastic]
-        [--opponent-state true|estimated] [--estimated-episodes 20] [--baselines]
+        [--opponent-state true|estimated] [--estimated-episodes 20] [--baselines] [--ego DRIVER ...]
         [--start-gap 2 8] [--start-alongside 0.1 1.5] [--seed 0] [--out DIR] [--no-pictures]
         [--no-progress] [--debug]
         [--pool N [--heldout]] [--train-pool N] [--pool-families F ...] [--pool-width LO HI] [--shipped]
@@ -22,7 +22,10 @@ start with the opponent 2-8 m ahead, the policy alone (flying and first laps) an
 reference driver alone, all in the same env from the same starts. Metric definitions: the table
 in `jaxrace.eval.metrics` (and the README). Actions are the deterministic mean unless
 --stochastic; the horizon is the policy's training episode length unless --max-time is given.
-With --baselines (or CHECKPOINT `none`) pure pursuit and follow-the-gap drive as ego too.
+With --baselines (or CHECKPOINT `none` without --ego) pure pursuit and follow-the-gap drive as
+ego too; --ego DRIVER (repeatable: "passer:3", "pure_pursuit:2.5", "follow_the_gap:2") adds a
+scripted ego. The passer (`jaxrace.env.drivers.passer`) reads the true states: it measures how
+often a track lets a car pass the opponent at all, the ceiling a policy's row is read against.
 
 --opponent-state estimated adds the closed loop: the same episodes with the ego's opponent slots
 from the true states and from its opponent estimator run inside the env (the car's estimator
@@ -93,6 +96,9 @@ def parse_args(argv=None):
                     help="LiDAR marcher of every env (default: the run's, see Config.lidar_backend)")
     ap.add_argument("--baselines", action="store_true",
                     help="also evaluate pure pursuit and follow-the-gap as ego")
+    ap.add_argument("--ego", action="append", default=None, metavar="DRIVER",
+                    help="a scripted ego (repeatable): 'passer:SPEED', 'pure_pursuit:SPEED', "
+                         "'follow_the_gap:SPEED'")
     ap.add_argument("--pp-speed", type=float, default=2.5, help="m/s of the pure-pursuit ego")
     ap.add_argument("--ftg-speed", type=float, default=2.0,
                     help="max m/s of the follow-the-gap ego")
@@ -151,6 +157,9 @@ def parse_args(argv=None):
     try:
         args.opp_specs = list(args.opponent or ["pure_pursuit:1.5"])
         args.opponents = [E.parse_opponent(s) for s in args.opp_specs]
+        from jaxrace.env.drivers import parse_driver
+
+        args.egos = [parse_driver(s) for s in args.ego or ()]
     except ValueError as e:
         ap.error(str(e))
     return args
@@ -265,9 +274,10 @@ def main(argv=None) -> int:
     specs = track_specs(args, policy)
     tracks = [t for t, _ in specs]
     drivers = [E.Driver("policy")] if policy is not None else []
-    if args.baselines or policy is None:
+    if args.baselines or (policy is None and not args.egos):
         drivers += [ScriptedDriver("pure_pursuit", args.pp_speed),
                     ScriptedDriver("follow_the_gap", args.ftg_speed)]
+    drivers += [d for d in args.egos if d not in drivers]
     name = "baselines" if ck is None else (ck.parent.name if ck.name == "checkpoint" else ck.name)
     out = Path(args.out or f"eval_{name}")
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)

@@ -1,4 +1,5 @@
-"""Scripted drivers, jittable and vmappable: pure pursuit on the raceline, follow-the-gap on LiDAR.
+"""Scripted drivers, jittable and vmappable: pure pursuit on the raceline, follow-the-gap on LiDAR,
+and a passer (pure pursuit that overtakes where the track leaves room beside the opponent).
 
 Both return normalised actions (..., 2) in [-1, 1] as RaceEnv.step expects them
 ([steer / steer_max, speed mapped from [speed_min, speed_max]]).
@@ -18,16 +19,27 @@ import jax.numpy as jnp
 from jaxrace.env.core import EnvParams, EnvState
 from jaxrace.observation import layout as OL
 from jaxrace.observation.builder import line_points_at
+from jaxrace.sim import dynamics
 
-__all__ = ["SCRIPTED_KINDS", "ScriptedDriver", "follow_the_gap", "parse_driver", "pure_pursuit",
-           "pure_pursuit_steer", "scripted_actions", "speed_to_action"]
+__all__ = ["PASS_CAR_CLEARANCE", "PASS_WALL_CLEARANCE", "SCRIPTED_KINDS", "ScriptedDriver", "follow_the_gap", "parse_driver",
+           "passer", "profile_speed", "pure_pursuit", "pure_pursuit_steer", "scripted_actions",
+           "speed_to_action"]
 
-SCRIPTED_KINDS = ("pure_pursuit", "follow_the_gap")
+SCRIPTED_KINDS = ("pure_pursuit", "follow_the_gap", "passer")
+# m, the passer's margins to the other car's side and to the wall (docs/decisions.md: the
+# passer's tuning)
+PASS_CAR_CLEARANCE = 0.06
+PASS_WALL_CLEARANCE = 0.12
 
 
 # outward shift of the pursued point, in units of pure pursuit's corner cut (lookahead^2 kappa / 8):
 # 0 solo crashes in 1024 pool episodes for 1.5-2.0, 0.4% at 2.5, 16.8% at 0 (docs/decisions.md)
 CUT_GAIN = 1.75
+
+
+def _point_index(s, length, n: int):
+    """Index of the resampled line point (n per lap of `length` m) at or before arc length s."""
+    return jnp.floor((s % length) / (length / n)).astype(jnp.int32) % n
 
 
 def speed_to_action(speed, params: EnvParams):
@@ -75,7 +87,7 @@ def pure_pursuit(state: EnvState, params: EnvParams, lookahead=0.6, speed=1.5,
     normal = jnp.stack([-tangent[..., 1], tangent[..., 0]], -1)
     n = kappa.shape[0]
     s_mid = state.s[..., None] + jnp.asarray(lookahead) * jnp.linspace(0.0, 1.0, 5)
-    idx = jnp.floor((s_mid % length) / (length / n)).astype(jnp.int32) % n
+    idx = _point_index(s_mid, length, n)
     cut = cut_gain * jnp.asarray(lookahead) ** 2 * kappa[idx].mean(-1) / 8.0
     target = target + (jnp.asarray(offset) - cut)[..., None] * normal
     wheelbase = state.vehicle.lf + state.vehicle.lr  # (A,)
@@ -84,6 +96,74 @@ def pure_pursuit(state: EnvState, params: EnvParams, lookahead=0.6, speed=1.5,
     speed_a = jnp.broadcast_to(speed_to_action(jnp.asarray(speed, jnp.float32), params),
                                steer_a.shape)
     return jnp.stack([steer_a, speed_a], -1)
+
+
+def profile_speed(state, tracks, lookahead):
+    """(A,) m/s: the raceline's speed profile at `lookahead` m ahead of each car's arc length
+    (nearest resampled point), the most a line-following driver may go there."""
+    n = tracks.num_points
+    ds = tracks.length[state.track_id] / n
+    j = jnp.round((state.s + lookahead) / ds).astype(jnp.int32) % n
+    return tracks.line_v[state.track_id][j]
+
+
+def passer(state: EnvState, params: EnvParams, lookahead=0.6, speed=3.0, engage=4.0,
+           window=3.0, car_clearance=PASS_CAR_CLEARANCE, wall_clearance=PASS_WALL_CLEARANCE,
+           ramp_in=3.5, ramp_out=3.0):
+    """A scripted overtaker for every car of a two-car env: actions (A, 2) in [-1, 1].
+
+    Pure pursuit of the raceline at its speed profile (capped at `speed` m/s). When the other
+    car is less than `engage` m ahead along the raceline, it looks for a lane beside it: a
+    car's width plus `car_clearance` m from the other car's side (taken at its lateral
+    position or on the raceline, whichever is nearer that side) and `wall_clearance` m from the
+    wall, on every room sample (`TrackSet.line_room`) from this car to `window` m past the
+    other car. With a lane it pursues the lane's middle at full profile speed, easing into it
+    over `ramp_in` m of gap; without one it follows on the raceline, its speed pulled toward
+    the other car's to stay a car length + 0.5 m behind. A side once taken (half a car width
+    off the other car's line, or beside it) is kept; `ramp_out` m after clearing the other car
+    by a car length + 0.3 m it is back on the raceline.
+    It reads the true states (both poses, speeds, arc lengths): a privileged expert, the
+    evaluator's measure of what passing a track allows, not a driver for the car.
+    """
+    ts = params.tracks
+    tid = state.track_id
+    length = ts.length[tid]
+    room = ts.line_room[tid]  # (N, 2) m [left, right]
+    n = room.shape[0]
+    v_line = jnp.minimum(profile_speed(state, ts, lookahead), speed)
+    if state.s.shape[0] < 2:  # alone: the raceline driver
+        return pure_pursuit(state, params, lookahead, v_line)
+    veh = state.vehicle
+    s_o, lat_o = state.s[::-1], state.lat[::-1]
+    gap = s_o - state.s
+    gap = gap - length * jnp.round(gap / length)  # m, the other car ahead (+) along the line
+    near = veh.length + 0.3
+    half = 0.5 * veh.width
+    # lane centre bounds (m from the raceline, on each side): beyond the other car, off the wall
+    lo = jnp.stack([jnp.maximum(lat_o, 0.0), -jnp.minimum(lat_o, 0.0)], -1) + (
+        half[::-1] + half + car_clearance)[:, None]  # (A, 2) [left, right]
+    wall = (half + wall_clearance)[:, None, None]
+    back = jnp.minimum(jnp.maximum(gap, 0.0), engage) + veh.length
+    ks = s_o[:, None] + (-back[:, None] + (window + back[:, None]) * jnp.linspace(0.0, 1.0, 17))
+    j = _point_index(ks, length, n)
+    slack = (room[j] - wall - lo[:, None, :]).min(1)  # (A, 2) m, the lane's narrowest spare
+    jt = _point_index(state.s + lookahead, length, n)
+    hi_t = room[jt] - wall[:, 0]  # (A, 2) at the pursued point
+    mid = jnp.minimum(0.5 * (lo + jnp.maximum(hi_t, lo)), hi_t) * jnp.array([1.0, -1.0])
+    beside = jnp.abs(gap) < near
+    merging = (gap <= -near) & (gap > -near - ramp_out)
+    kept = beside | merging | (jnp.abs(state.lat - lat_o) > half)
+    left = jnp.where(kept, state.lat > lat_o, slack[:, 0] >= slack[:, 1])
+    engaged = (gap > 0.0) & (gap < engage)
+    passing = beside | merging | (engaged & (jnp.where(left, slack[:, 0], slack[:, 1]) >= 0.0))
+    share = jnp.where(engaged & ~beside, jnp.clip((engage - gap) / ramp_in, 0.0, 1.0),
+                      jnp.where(merging, jnp.clip((gap + near + ramp_out) / ramp_out, 0.0, 1.0),
+                                1.0))
+    off = jnp.where(passing, share * jnp.where(left, mid[:, 0], mid[:, 1]), 0.0)
+    v_follow = jnp.clip(state.cars.x[::-1, dynamics.IV] + 1.5 * (gap - veh.length - 0.5),
+                        0.0, v_line)
+    v = jnp.where(engaged & ~passing, v_follow, v_line)
+    return pure_pursuit(state, params, lookahead, v, off)
 
 
 def follow_the_gap(obs, params: EnvParams, speed_max=2.0, speed_min=0.5, bubble=0.5,
@@ -134,7 +214,8 @@ def follow_the_gap(obs, params: EnvParams, speed_max=2.0, speed_min=0.5, bubble=
 @dataclasses.dataclass(frozen=True)
 class ScriptedDriver:
     """A scripted driver by name: pure pursuit of the raceline at `speed` (m/s) with `lookahead`
-    (m) and a lateral `offset` (m, left +), or follow-the-gap up to `speed`."""
+    (m) and a lateral `offset` (m, left +), follow-the-gap up to `speed`, or the passer (`passer`)
+    at the raceline's profile capped at `speed`."""
 
     kind: str
     speed: float = 1.5
@@ -157,11 +238,12 @@ class ScriptedDriver:
 
 
 def parse_driver(spec: str) -> ScriptedDriver:
-    """"pure_pursuit[:SPEED[:OFFSET]]" or "follow_the_gap[:SPEED]" (m/s, m) -> ScriptedDriver."""
+    """"pure_pursuit[:SPEED[:OFFSET]]", "follow_the_gap[:SPEED]" or "passer[:SPEED]" (m/s, m)
+    -> ScriptedDriver."""
     kind, *rest = str(spec).strip().split(":")
     if kind not in SCRIPTED_KINDS or len(rest) > (2 if kind == "pure_pursuit" else 1):
-        raise ValueError(f"bad driver {spec!r}: use 'pure_pursuit:SPEED[:OFFSET]' or "
-                         "'follow_the_gap:SPEED' (SPEED in m/s, OFFSET in m)")
+        raise ValueError(f"bad driver {spec!r}: use 'pure_pursuit:SPEED[:OFFSET]', "
+                         "'follow_the_gap:SPEED' or 'passer:SPEED' (SPEED in m/s, OFFSET in m)")
     try:
         nums = [float(x) for x in rest]
     except ValueError:
@@ -177,4 +259,6 @@ def scripted_actions(driver: ScriptedDriver, state: EnvState, obs, params: EnvPa
     v = driver.speed if speed is None else speed
     if driver.kind == "pure_pursuit":
         return pure_pursuit(state, params, driver.lookahead, v, driver.offset)
+    if driver.kind == "passer":
+        return passer(state, params, driver.lookahead, v)
     return follow_the_gap(obs, params, speed_max=v, speed_min=jnp.minimum(0.5, v))

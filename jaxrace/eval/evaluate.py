@@ -186,9 +186,7 @@ def solo_horizon(track_data, speed_cap: float) -> float:
 def _raceline_action(state, envp: EnvParams, i: int, lookahead: float, cap):
     """The reference driver for car i: pure pursuit at the raceline's speed at the lookahead
     point, clipped to `cap` m/s."""
-    from jaxrace.train.ppo import profile_speed
-
-    v = jnp.minimum(profile_speed(state, envp.tracks, lookahead), cap)
+    v = jnp.minimum(drivers.profile_speed(state, envp.tracks, lookahead), cap)
     return drivers.pure_pursuit(state, envp, lookahead, v)[i]
 
 

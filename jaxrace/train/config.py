@@ -65,6 +65,12 @@ class Config:
     # is start_alongside_gap m ahead on the raceline (passing practice; evaluation never does)
     start_alongside_prob: float = 0.0
     start_alongside_gap: tuple[float, float] = (0.0, 1.5)
+    # imitation of a privileged expert on the learner's own states: expert_coef x the mean
+    # squared difference between the policy's mode action and the scripted passer's
+    # (jaxrace.env.drivers.passer, which reads the true states) is added to the loss, its
+    # weight falling linearly to 0 over expert_updates updates (0: constant); 0 = off
+    expert_coef: float = 0.0
+    expert_updates: int = 0
     # the observation's opponent slots: "true" states, or "estimated" by each car's opponent
     # estimator in the env (the car's own code; trains on the full 1080-beam scan, slower)
     opponent_state: str = "true"
@@ -179,7 +185,7 @@ class Config:
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 err(f"{k} must be an integer >= 1, got {v!r}")
         for k in ("lidar_refine_iterations", "track_pool", "track_pool_seed", "tracks_per_batch",
-                  "track_refresh_every", "dr_delay"):
+                  "track_refresh_every", "dr_delay", "expert_updates"):
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 err(f"{k} must be an integer >= 0, got {v!r}")
@@ -190,7 +196,8 @@ class Config:
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
                 err(f"{k} must be a number > 0, got {v!r}")
-        nonneg = ("vf_clip", "vf_coef", "ent_coef", "max_minutes", "dr_odom_noise", "opp_offset")
+        nonneg = ("vf_clip", "vf_coef", "ent_coef", "max_minutes", "dr_odom_noise", "opp_offset",
+                  "expert_coef")
         for k in nonneg:
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
@@ -213,6 +220,8 @@ class Config:
             err("pursuit_frac / pool_frac need num_agents >= 2 (an opponent to drive)")
         if self.num_agents != 2 and self.start_alongside_prob > 0:
             err("start_alongside_prob needs num_agents == 2 (a leader to start beside)")
+        if self.num_agents != 2 and self.expert_coef > 0:
+            err("expert_coef needs num_agents == 2 (the expert is a passer)")
         for k in ("start_gap", "start_alongside_gap", "opp_speed"):
             v = getattr(self, k)
             if len(v) != 2 or not 0.0 <= v[0] <= v[1]:

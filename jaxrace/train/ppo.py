@@ -61,7 +61,15 @@ resumed run gets the same tracks -- with identical shapes (no recompilation) and
 env's episode on it. Scripted opponents draw per episode: follow-the-gap or pure pursuit with a
 lateral offset (Config.opp_ftg_prob, opp_offset, opp_offset_prob), pulled in where the offset
 line nears a wall (`safe_offset`), at the drawn speed capped by the raceline's speed profile
-(`profile_speed`).
+(`jaxrace.env.drivers.profile_speed`).
+
+Imitation of a privileged expert (Config.expert_coef > 0). Each rollout step also labels every
+learner row with the action of the scripted passer (`jaxrace.env.drivers.passer`, which reads
+the true states of both cars and the track's room) on the state the learner acted on, and the
+loss adds expert_coef x the mean squared difference between the policy's mode action and that
+label (weighted like every term; falling linearly to 0 over Config.expert_updates updates).
+Labels on the learner's own states, not on the expert's, so the policy learns what to do from
+wherever it drives (the DAgger idea), while PPO's reward keeps shaping it.
 """
 
 from __future__ import annotations
@@ -100,7 +108,6 @@ __all__ = [
     "compute_gae",
     "load_training_tracks",
     "make_train",
-    "profile_speed",
     "safe_offset",
     "training_track_paths",
 ]
@@ -151,6 +158,7 @@ class Transition(NamedTuple):
     done: jax.Array  # env episode ended at this step
     terminated: jax.Array  # this car crashed at this step (no bootstrap)
     valid: jax.Array  # False on the auto-reset step (dropped)
+    expert: Any = None  # (.., 2) the passer's env action on the same state (Config.expert_coef)
 
 
 # ------------------------------------------------------------------------------------- GAE
@@ -206,15 +214,6 @@ def load_training_tracks(cfg: Config) -> list:
 
 
 OFFSET_CLEARANCE = 0.3  # m of wall distance below which an offset line is pulled in
-
-
-def profile_speed(state, tracks, lookahead):
-    """(A,) m/s: the raceline's speed profile at `lookahead` m ahead of each car's arc length
-    (nearest resampled point), the most a line-following driver may go there."""
-    n = tracks.num_points
-    ds = tracks.length[state.track_id] / n
-    j = jnp.round((state.s + lookahead) / ds).astype(jnp.int32) % n
-    return tracks.line_v[state.track_id][j]
 
 
 def safe_offset(state, tracks, offset):
@@ -293,6 +292,7 @@ class PPO:
             axes = jax.tree.map(lambda _: None, self.base_params)
             axes = axes.replace(start_swap_prob=0)
         self._driver_params = self.base_params.replace(start_swap_prob=0.0)
+        self.use_expert = cfg.expert_coef > 0
         self.venv = VecEnv(self.env, self.n, params_axes=axes)
         self.net = make_network(cfg)
         self.batch_rows = cfg.num_steps * self.R  # per device
@@ -501,7 +501,7 @@ class PPO:
             if cfg.opp_offset > 0:
                 offset = jax.vmap(safe_offset, (0, None, 0))(st, dp.tracks, offset)
             # the drawn speed, capped by the raceline's profile (no skid off in tight corners)
-            speed = jnp.minimum(opp.speed[:, None], jax.vmap(profile_speed, (0, None, None))(
+            speed = jnp.minimum(opp.speed[:, None], jax.vmap(drivers.profile_speed, (0, None, None))(
                 st, dp.tracks, cfg.opp_lookahead))
             pp = jax.vmap(drivers.pure_pursuit, (0, None, None, 0, 0))(
                 st, dp, cfg.opp_lookahead, speed, offset)
@@ -590,11 +590,16 @@ class PPO:
             _, env_state2, rew, done, info = self.venv.step(k_env, env_state, act, env_params)
             opp = self._resample_opponents(opp, done, k_res)
             per_car = lambda x: jnp.broadcast_to(x[:, None], (self.n, self.A))
+            expert = None
+            if self.use_expert:  # labelled on the state acted on, before the step
+                dp = self._driver_params if ts.tracks is None else self._driver_params.replace(
+                    tracks=ts.tracks)
+                expert = self.rows(jax.vmap(drivers.passer, (0, None))(env_state, dp))
             tr = Transition(
                 obs=self.rows(nobs), raw_action=self.rows(raw), logp=self.rows(logp),
                 value=self.rows(value), reward=self.rows(rew) * cfg.reward_scale,
                 done=self.rows(per_car(done)), terminated=self.rows(info["terminated"]),
-                valid=self.rows(per_car(info["valid"])))
+                valid=self.rows(per_car(info["valid"])), expert=expert)
             dev = (obs - norm.mean) * live[:, None, None]
             s1 = s1 + dev.sum((0, 1))
             s2 = s2 + (dev * dev).sum((0, 1))
@@ -620,9 +625,9 @@ class PPO:
         return ts, traj, last_value, (b_mean, b_var, cnt), ep
 
     # ------------------------------------------------------------------ learn
-    def _loss(self, params, mb, hp: HyperParams, denom):
+    def _loss(self, params, mb, hp: HyperParams, denom, expert_w):
         cfg = self.cfg
-        obs, raw, logp_old, v_old, adv, target, w = mb
+        obs, raw, logp_old, v_old, adv, target, *expert, w = mb
         mean_pre, log_std, v = self.net.apply(params, obs)
         dist = make_dist(cfg.action_dist, mean_pre, log_std)
         logp = dist.log_prob(raw)
@@ -642,9 +647,13 @@ class PPO:
             vl = jnp.maximum(vl, (vc - target) ** 2)
         pg_loss, v_loss, entropy = msum(pg), 0.5 * msum(vl), msum(ent)
         loss = pg_loss + hp.vf_coef * v_loss - hp.ent_coef * entropy
-        aux = {"loss": loss, "pg_loss": pg_loss, "v_loss": v_loss, "entropy": entropy,
+        aux = {"pg_loss": pg_loss, "v_loss": v_loss, "entropy": entropy,
                "approx_kl": msum((ratio - 1.0) - log_ratio),
                "clip_frac": msum((jnp.abs(ratio - 1.0) > eps).astype(jnp.float32))}
+        if expert:  # imitation of the passer (Config.expert_coef)
+            aux["expert_loss"] = msum(((dist.mode() - expert[0]) ** 2).sum(-1))
+            loss = loss + expert_w * aux["expert_loss"]
+        aux["loss"] = loss
         return loss, aux
 
     def _learn(self, ts: TrainState, traj: Transition, last_value, key):
@@ -654,8 +663,13 @@ class PPO:
                                   traj.terminated, traj.valid, hp.gamma, hp.gae_lambda)
         w = traj.valid.astype(jnp.float32)
         flat = lambda x: x.reshape((self.batch_rows,) + x.shape[2:])
-        batch = tuple(flat(x) for x in (traj.obs, traj.raw_action, traj.logp, traj.value, adv,
-                                        target, w))
+        cols = (traj.obs, traj.raw_action, traj.logp, traj.value, adv, target)
+        if self.use_expert:
+            cols += (traj.expert,)
+        batch = tuple(flat(x) for x in cols + (w,))
+        expert_w = jnp.float32(cfg.expert_coef)
+        if cfg.expert_updates > 0:
+            expert_w = expert_w * jnp.clip(1.0 - ts.update / cfg.expert_updates, 0.0, 1.0)
         m, mb = cfg.num_minibatches, self.mb_size
         grad_fn = jax.value_and_grad(self._loss, has_aux=True)
 
@@ -666,7 +680,7 @@ class PPO:
             params, opt_state = carry
             step, data = data
             denom = jnp.maximum(self._psum(data[-1].sum()), 1.0)
-            (_, aux), grads = grad_fn(params, data, hp, denom)
+            (_, aux), grads = grad_fn(params, data, hp, denom, expert_w)
             grads = self._psum(grads)
             aux = {k: self._psum(v) for k, v in aux.items()}
             aux["grad_norm"] = jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree.leaves(grads)))
@@ -760,7 +774,8 @@ class PPO:
         """
         if not self.sharded:
             return self._rollout_part, self._learn_part
-        tr = jax.tree.map(lambda _: P(None, AXIS), Transition(*([0] * 8)))
+        tr = jax.tree.map(lambda _: P(None, AXIS),
+                          Transition(*([0] * 8), expert=0 if self.use_expert else None))
         mid = (self.specs, tr, P(AXIS), (P(), P(), P()), P(), P())
         ro = self._shard(self._rollout_part, (self.specs,), mid)
         le = self._shard(self._learn_part, mid, (self.specs, P()))

@@ -1,0 +1,88 @@
+"""The scripted passer (a privileged expert) and the trainer's imitation of it."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from jaxrace.env import drivers
+from jaxrace.eval.evaluate import eval_env, evaluate_track
+from jaxrace.tracks.registry import load_trackset
+from jaxrace.train.config import PRESETS, Config, ConfigError
+from jaxrace.train.ppo import make_train
+
+PP = drivers.parse_driver("pure_pursuit:1.5")
+PASSER = drivers.parse_driver("passer:3")
+
+
+def _row(track, episodes=8, max_time=20.0):
+    ts, data = load_trackset([track])
+    keys = jax.random.split(jax.random.PRNGKey(0), episodes)
+    return evaluate_track(ts, data[0], PASSER, PP, None, keys, max_time=max_time)
+
+
+def test_parse_passer():
+    assert PASSER == drivers.ScriptedDriver("passer", 3.0)
+    assert PASSER.label == "passer:3"
+    with pytest.raises(ValueError, match="passer:SPEED"):
+        drivers.parse_driver("passer:3:0.2")
+
+
+def test_passer_alone_is_the_raceline_driver():
+    ts, _ = load_trackset(["narrow"])
+    env, envp = eval_env(ts, Config(), num_agents=1)
+    _, st = env.reset(jax.random.PRNGKey(3), envp)
+    v = np.minimum(np.asarray(drivers.profile_speed(st, envp.tracks, 0.6)), 2.0)
+    np.testing.assert_array_equal(np.asarray(drivers.passer(st, envp, speed=2.0)),
+                                  np.asarray(drivers.pure_pursuit(st, envp, 0.6, v)))
+
+
+def test_passer_overtakes_on_the_shipped_narrow_track_without_contact():
+    """The 1.2 m shipped track leaves lanes beside a raceline opponent: the passer takes them."""
+    row = _row("narrow")
+    assert row["overtake_success"] >= 0.75
+    assert row["car_collision_rate"] == 0.0
+
+
+def test_passer_holds_back_where_no_lane_fits():
+    """On the 0.9-1 m lab loop no lane of a car's width plus the clearances exists: it follows."""
+    row = _row("lab_loop")
+    assert row["overtake_success"] == 0.0
+    assert row["collision_rate"] == 0.0
+
+
+def test_expert_config_is_checked():
+    with pytest.raises(ConfigError, match="expert_coef must be a number >= 0"):
+        Config(expert_coef=-1.0)
+    with pytest.raises(ConfigError, match="expert_updates must be an integer >= 0"):
+        Config(expert_updates=-2)
+    with pytest.raises(ConfigError, match="expert_coef needs num_agents == 2"):
+        Config(num_agents=1, expert_coef=1.0)
+
+
+def test_imitation_term_pulls_the_policy_toward_the_passer():
+    cfg = Config(**{**PRESETS["test_pool"], "num_updates": 8, "expert_coef": 2.0})
+    _, m = jax.jit(make_train(cfg))(jax.random.PRNGKey(0))
+    loss = np.asarray(m["expert_loss"])
+    assert loss.shape == (8,) and np.all(np.isfinite(loss))
+    assert loss[-2:].mean() < 0.7 * loss[:2].mean()
+    off = Config(**{**PRESETS["test_pool"], "num_updates": 2})
+    _, m0 = jax.jit(make_train(off))(jax.random.PRNGKey(0))
+    assert "expert_loss" not in m0
+
+
+def test_evaluate_script_runs_a_scripted_ego(tmp_path):
+    import json
+
+    from jaxrace.cli import evaluate
+
+    out = tmp_path / "ev"
+    rc = evaluate.main(["none", "--ego", "passer:3", "--track", "narrow", "--episodes", "2",
+                        "--solo-episodes", "1", "--max-time", "2", "--no-pictures",
+                        "--no-progress", "--out", str(out)])
+    assert rc == 0
+    doc = json.loads((out / "report.json").read_text())
+    assert [r["label"] for r in doc["rows"]] == ["passer:3"]
+    with pytest.raises(SystemExit):
+        evaluate.main(["none", "--ego", "passer:x", "--track", "narrow"])
