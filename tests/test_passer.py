@@ -68,8 +68,8 @@ def test_imitation_term_pulls_the_policy_toward_the_passer():
     assert loss.shape == (8,) and np.all(np.isfinite(loss))
     assert loss[-2:].mean() < 0.7 * loss[:2].mean()
     off = Config(**{**PRESETS["test_pool"], "num_updates": 2})
-    _, m0 = jax.jit(make_train(off))(jax.random.PRNGKey(0))
-    assert "expert_loss" not in m0
+    _, m0 = jax.eval_shape(make_train(off), jax.random.PRNGKey(0))
+    assert "expert_loss" not in m0 and "pg_loss" in m0
 
 
 def test_evaluate_script_runs_a_scripted_ego(tmp_path):

@@ -1,7 +1,7 @@
 """Scripted drivers, jittable and vmappable: pure pursuit on the raceline, follow-the-gap on LiDAR,
 and a passer (pure pursuit that overtakes where the track leaves room beside the opponent).
 
-Both return normalised actions (..., 2) in [-1, 1] as RaceEnv.step expects them
+All return normalised actions (..., 2) in [-1, 1] as RaceEnv.step expects them
 ([steer / steer_max, speed mapped from [speed_min, speed_max]]).
 
     act = pure_pursuit(state, params, lookahead=0.6, speed=1.5)     # (A, 2), one env
@@ -21,9 +21,9 @@ from jaxrace.observation import layout as OL
 from jaxrace.observation.builder import line_points_at
 from jaxrace.sim import dynamics
 
-__all__ = ["PASS_CAR_CLEARANCE", "PASS_WALL_CLEARANCE", "SCRIPTED_KINDS", "ScriptedDriver", "follow_the_gap", "parse_driver",
-           "passer", "profile_speed", "pure_pursuit", "pure_pursuit_steer", "scripted_actions",
-           "speed_to_action"]
+__all__ = ["PASS_CAR_CLEARANCE", "PASS_WALL_CLEARANCE", "SCRIPTED_KINDS", "ScriptedDriver",
+           "follow_the_gap", "parse_driver", "passer", "profile_speed", "pure_pursuit",
+           "pure_pursuit_steer", "scripted_actions", "speed_to_action"]
 
 SCRIPTED_KINDS = ("pure_pursuit", "follow_the_gap", "passer")
 # m, the passer's margins to the other car's side and to the wall (docs/decisions.md: the
