@@ -382,7 +382,7 @@ class Config:
 # will see (each car's opponent estimator in the env, on the full scan: ~4x fewer env steps/s,
 # so its 19 min budget covers fewer updates).
 # The pool presets imitate the scripted passer, its weight falling to 0 over the run: two
-# seeds lifted every held-out band (docs/decisions.md, imitation of the passer).
+# seeds lifted every held-out band, a third all but 1.2-2 m (docs/decisions.md, the passer).
 # rew_collision = -100: at the env's -5 a pass 2 s sooner pays for a ~20% crash risk, so the
 # policy learns risky passes (docs/decisions.md).
 # domain randomisation and opponent variety of the pool presets (their start gaps stay below the
