@@ -37,7 +37,8 @@ def test_purejaxrl_style_vmapped_rollout(single):
     """Vmapped reset/step in a scan, a LogWrapper-like return tracker, same-step auto-reset."""
     env, params = single
     n, steps = 4, 50  # 2 s episodes at 0.05 s: every env ends at step 40 (or earlier)
-    obs, st = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
+    obs, st = jax.jit(jax.vmap(env.reset, (0, None)))(jax.random.split(jax.random.PRNGKey(0), n),
+                                                      params)
     assert obs.shape == (n, OL.OBS_SIZE)
 
     def body(carry, k):
@@ -65,17 +66,17 @@ def test_opponent_speed_is_a_param_leaf(single):
     batch = params.replace(opponent_speed=jnp.array([0.5, 2.5]))
     axes = jax.tree.map(lambda _: None, params).replace(opponent_speed=0)
     keys = jax.random.split(jax.random.PRNGKey(2), 2)
-    obs, st = jax.vmap(env.reset, (0, axes))(keys, batch)
+    obs, st = jax.jit(jax.vmap(env.reset, (0, axes)))(keys, batch)
+    step = jax.jit(jax.vmap(env.step, (0, 0, None, axes)))  # eager: op by op, minutes
     for _ in range(20):
-        obs, st, r, d, info = jax.vmap(env.step, (0, 0, None, axes))(
-            keys, st, jnp.zeros(2), batch)
+        obs, st, r, d, info = step(keys, st, jnp.zeros(2), batch)
     v_opp = np.asarray(st.cars.x[:, 1, 3])
     assert v_opp[1] > v_opp[0] + 0.5
 
 
 def test_bad_action_shape_is_named(single):
     env, params = single
-    _, st = env.reset(jax.random.PRNGKey(0), params)
+    _, st = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     with pytest.raises(ValueError, match="action must have shape"):
         env.step(jax.random.PRNGKey(0), st, jnp.zeros(3), params)
 
@@ -89,7 +90,7 @@ def test_multi_agent_dict_view():
     race = RaceEnv(EnvConfig())
     params = race.default_params(load_trackset("default")[0], max_time=1.0)
     env = MultiAgentRace(race)
-    obs, st = env.reset(jax.random.PRNGKey(0), params)
+    obs, st = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     assert set(obs) == {"car_0", "car_1"} and obs["car_0"].shape == (OL.OBS_SIZE,)
     step = jax.jit(env.step)
     acts = {"car_0": jnp.array([0.0, 0.0]), "car_1": jnp.array([0.0, 0.0])}

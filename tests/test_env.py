@@ -264,7 +264,7 @@ def test_obs_and_full_modes_read_the_same_beams(ring):
 def test_actions_shape_and_dtype_are_checked():
     env = RaceEnv(EnvConfig())
     params = env.default_params(load_trackset("default")[0])
-    _, st = env.reset(jax.random.PRNGKey(0), params)
+    _, st = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     with pytest.raises(ValueError, match=r"actions must have shape \(2, 2\)"):
         env.step(jax.random.PRNGKey(0), st, jnp.zeros((2, 1)), params)  # was read as speed
     with pytest.raises(ValueError, match="actions must have shape"):
@@ -300,7 +300,7 @@ def test_body_size_comes_from_the_vehicle_params():
     env = RaceEnv(EnvConfig())
     tracks = load_trackset("default")[0]
     params = env.default_params(tracks, start_lateral=0.0, start_heading=0.0)
-    _, st = env.reset(jax.random.PRNGKey(3), params)
+    _, st = jax.jit(env.reset)(jax.random.PRNGKey(3), params)
     # half the local width at car 0's position: a body wider than twice that hits the walls
     wide = st.vehicle.replace(width=jnp.full((2,), 6.0))
     wall_default, _ = env._contacts(st, st.cars, params)

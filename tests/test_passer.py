@@ -32,7 +32,7 @@ def test_parse_passer():
 def test_passer_alone_is_the_raceline_driver():
     ts, _ = load_trackset(["narrow"])
     env, envp = eval_env(ts, Config(), num_agents=1)
-    _, st = env.reset(jax.random.PRNGKey(3), envp)
+    _, st = jax.jit(env.reset)(jax.random.PRNGKey(3), envp)
     v = np.minimum(np.asarray(drivers.profile_speed(st, envp.tracks, 0.6)), 2.0)
     np.testing.assert_array_equal(np.asarray(drivers.passer(st, envp, speed=2.0)),
                                   np.asarray(drivers.pure_pursuit(st, envp, 0.6, v)))

@@ -236,6 +236,22 @@ def test_training_improves_return(small):
     assert float(state.obs_norm.count) > 0
 
 
+def test_collisions_per_min_does_not_depend_on_where_episodes_end(small):
+    """3 crash endings in 1200 live env steps of 0.05 s (1 min of driving): 3 per min, while
+    `collisions` (per ended episode) reads 1.0 when refreshes cut every other episode."""
+    _, ppo, _, _, _ = small
+    assert ppo.control_dt == pytest.approx(0.05)
+    keys = ("episodes", "reward", "return", "length", "laps", "overtakes", "crash",
+            "collisions", "car_collisions", "ahead", "lap_time_sum", "lap_time_n",
+            "drive_steps", "pp_episodes", "pp_ahead", "pp_collisions")
+    ep = {k: jnp.float32(0.0) for k in keys}
+    m = ppo._metrics({**ep, "episodes": 3.0, "collisions": 3.0, "drive_steps": 1200.0}, {})
+    assert float(m["collisions"]) == 1.0 and float(m["collisions_per_min"]) == pytest.approx(3.0)
+    m = ppo._metrics({**ep, "episodes": 0.0, "drive_steps": 1200.0}, {})
+    assert float(m["collisions_per_min"]) == 0.0 and np.isnan(float(m["collisions"]))
+    assert np.isnan(float(ppo._metrics(ep, {})["collisions_per_min"]))  # nothing driven
+
+
 def test_checkpoint_round_trip_and_bitwise_resume(small, tmp_path):
     cfg, ppo, chunk, state0, _ = small
     straight, _ = chunk(chunk(state0, 2)[0], 2)

@@ -74,7 +74,7 @@ from jaxrace.train.config import (
 )
 from jaxrace.train.sweep import LOWER_IS_BETTER
 
-LIVE_KEYS = ("return", "laps", "overtakes", "collisions")
+LIVE_KEYS = ("return", "laps", "overtakes", "collisions_per_min")
 
 
 def log(*a):
@@ -570,7 +570,7 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
                                 ret=f"{last.get('return', float('nan')):.1f}",
                                 laps=f"{last.get('laps', float('nan')):.2f}",
                                 ovt=f"{last.get('overtakes', float('nan')):.2f}",
-                                col=f"{last.get('collisions', float('nan')):.2f}")
+                                col_min=f"{last.get('collisions_per_min', float('nan')):.2f}")
     except KeyboardInterrupt:
         stop["requested"] = True
         phase_s.update(saved_phase)
@@ -603,7 +603,8 @@ def _train(args, cfg, ppo, tracks, track_data, state, done, planned, resume_dir,
         result["agent_steps_per_s"] = round(n_run * agent_steps / run_s, 1)
     if csv_path.is_file():
         result["final_return"] = final_return(runs.read_rows(csv_path))
-        for key in ("ahead", "pp_ahead", "collisions", "laps", "lap_time"):
+        for key in ("ahead", "pp_ahead", "collisions", "collisions_per_min", "laps",
+                    "lap_time"):
             tail = [r[key] for r in rows_all[-max(1, n_run // 10):] if key in r]
             vals = [v for v in tail if math.isfinite(v)]
             if vals:

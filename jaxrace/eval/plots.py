@@ -255,7 +255,8 @@ def _num(v):
 
 
 TRAIN_PANELS = (("return", "episode return"), ("ahead", "ends ahead"),
-                ("collisions", "collision rate"), ("laps", "laps / episode"),
+                ("collisions", "collisions / ended episode"),
+                ("collisions_per_min", "collisions / min driven"), ("laps", "laps / episode"),
                 ("overtakes", "overtakes / episode"), ("lap_time", "lap time (s)"),
                 ("entropy", "policy entropy"), ("v_loss", "value loss"))
 

@@ -253,8 +253,11 @@ class PPO:
     v_loss, entropy, approx_kl, clip_frac, grad_norm (before clipping), lr (the annealed step
     size), std (mean action std), explained_var. Episodes that a track refresh restarts end
     neither by a crash nor by the time limit and are not counted: with track_refresh_every x
-    num_steps shorter than an episode, every counted episode is a crash (collisions reads 1.0);
-    the evaluator's rates (jaxrace.eval) are the ones to compare.
+    num_steps shorter than an episode, every counted episode is a crash (collisions reads 1.0).
+    collisions_per_min does not depend on where episodes end: the episodes that ended in a
+    collision of any car per minute of driving (the learner envs' live steps x the control
+    period), the training figure to watch with refresh on. The evaluator's rates (jaxrace.eval)
+    are the ones to compare policies by.
     """
 
     def __init__(self, config: Config, tracks=None):
@@ -292,6 +295,7 @@ class PPO:
             axes = jax.tree.map(lambda _: None, self.base_params)
             axes = axes.replace(start_swap_prob=0)
         self._driver_params = self.base_params.replace(start_swap_prob=0.0)
+        self.control_dt = float(self.base_params.dt) * self.env.config.substeps  # s per env step
         self.use_expert = cfg.expert_coef > 0
         self.venv = VecEnv(self.env, self.n, params_axes=axes)
         self.net = make_network(cfg)
@@ -562,6 +566,7 @@ class PPO:
             "ahead": ahead.sum(),
             "lap_time_sum": (lap_t * has_lap).sum(),
             "lap_time_n": has_lap.sum(),
+            "drive_steps": info["valid"].astype(f).sum(),
         }
         if self.n_pp:
             dp = d[: self.n_pp]
@@ -751,6 +756,10 @@ class PPO:
             "car_collisions": per_ep(ep["car_collisions"]), "ahead": per_ep(ep["ahead"]),
             "lap_time": jnp.where(ep["lap_time_n"] > 0,
                                   ep["lap_time_sum"] / jnp.maximum(ep["lap_time_n"], 1.0), nan),
+            "collisions_per_min": jnp.where(
+                ep["drive_steps"] > 0,
+                ep["collisions"] / jnp.maximum(ep["drive_steps"] * self.control_dt / 60.0, 1e-9),
+                nan),
         }
         if self.n_pp:
             npp = jnp.maximum(ep["pp_episodes"], 1.0)

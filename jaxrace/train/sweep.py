@@ -89,10 +89,10 @@ def ensure_safe_xla_cpu() -> bool:
 
 
 # Training metrics where smaller is better (everything else ranks larger-first).
-LOWER_IS_BETTER = frozenset({"collisions", "crash", "car_collisions", "pp_collisions",
-                             "lap_time", "loss", "v_loss", "pg_loss", "length"})
-SUMMARY_KEYS = ("return", "ahead", "pp_ahead", "collisions", "pp_collisions", "crash",
-                "overtakes", "laps", "lap_time", "reward")
+LOWER_IS_BETTER = frozenset({"collisions", "collisions_per_min", "crash", "car_collisions",
+                             "pp_collisions", "lap_time", "loss", "v_loss", "pg_loss", "length"})
+SUMMARY_KEYS = ("return", "ahead", "pp_ahead", "collisions", "collisions_per_min",
+                "pp_collisions", "crash", "overtakes", "laps", "lap_time", "reward")
 SWEEP_FILE = "sweep.json"
 
 
