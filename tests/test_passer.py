@@ -10,7 +10,7 @@ from jaxrace.env import drivers
 from jaxrace.eval.evaluate import eval_env, evaluate_track
 from jaxrace.tracks.registry import load_trackset
 from jaxrace.train.config import PRESETS, Config, ConfigError
-from jaxrace.train.ppo import make_train
+from jaxrace.train.ppo import expert_weight, make_train
 
 PP = drivers.parse_driver("pure_pursuit:1.5")
 PASSER = drivers.parse_driver("passer:3")
@@ -59,6 +59,18 @@ def test_expert_config_is_checked():
         Config(expert_updates=-2)
     with pytest.raises(ConfigError, match="expert_coef needs num_agents == 2"):
         Config(num_agents=1, expert_coef=1.0)
+    with pytest.raises(ConfigError, match=r"expert_floor must be in \[0, 1\]"):
+        Config(expert_floor=1.5)
+
+
+def test_expert_weight_schedule():
+    """coef 2 over 4 updates down to a floor of 0.25: 2, 1.625, ..., 0.5, then 0.5 for good;
+    without a floor it reaches 0; expert_updates 0 keeps it constant."""
+    w = lambda **kw: [float(expert_weight(Config(expert_coef=2.0, **kw), u)) for u in range(7)]
+    np.testing.assert_allclose(w(expert_updates=4, expert_floor=0.25),
+                               [2.0, 1.625, 1.25, 0.875, 0.5, 0.5, 0.5])
+    np.testing.assert_allclose(w(expert_updates=4), [2.0, 1.5, 1.0, 0.5, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(w(expert_floor=0.25), [2.0] * 7)
 
 
 def test_imitation_term_pulls_the_policy_toward_the_passer():

@@ -68,9 +68,11 @@ class Config:
     # imitation of a privileged expert on the learner's own states: expert_coef x the mean
     # squared difference between the policy's mode action and the scripted passer's
     # (jaxrace.env.drivers.passer, which reads the true states) is added to the loss, its
-    # weight falling linearly to 0 over expert_updates updates (0: constant); 0 = off
+    # weight falling linearly to expert_floor x expert_coef over expert_updates updates (0:
+    # constant) and staying there; 0 = off
     expert_coef: float = 0.0
     expert_updates: int = 0
+    expert_floor: float = 0.0
     # the observation's opponent slots: "true" states, or "estimated" by each car's opponent
     # estimator in the env (the car's own code; trains on the full 1080-beam scan, slower)
     opponent_state: str = "true"
@@ -203,7 +205,7 @@ class Config:
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
                 err(f"{k} must be a number >= 0, got {v!r}")
         for k in ("start_swap_prob", "pursuit_swap_prob", "start_alongside_prob", "pursuit_frac",
-                  "pool_frac", "gae_lambda", "opp_ftg_prob", "opp_offset_prob"):
+                  "pool_frac", "gae_lambda", "opp_ftg_prob", "opp_offset_prob", "expert_floor"):
             v = getattr(self, k)
             if not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                 err(f"{k} must be in [0, 1], got {v!r}")

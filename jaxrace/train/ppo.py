@@ -67,7 +67,8 @@ Imitation of a privileged expert (Config.expert_coef > 0). Each rollout step als
 learner row with the action of the scripted passer (`jaxrace.env.drivers.passer`, which reads
 the true states of both cars and the track's room) on the state the learner acted on, and the
 loss adds expert_coef x the mean squared difference between the policy's mode action and that
-label (weighted like every term; falling linearly to 0 over Config.expert_updates updates).
+label (weighted like every term; falling linearly to Config.expert_floor x expert_coef over
+Config.expert_updates updates).
 Labels on the learner's own states, not on the expert's, so the policy learns what to do from
 wherever it drives (the DAgger idea), while PPO's reward keeps shaping it.
 """
@@ -106,6 +107,7 @@ __all__ = [
     "TrainState",
     "Transition",
     "compute_gae",
+    "expert_weight",
     "load_training_tracks",
     "make_train",
     "safe_offset",
@@ -162,6 +164,17 @@ class Transition(NamedTuple):
 
 
 # ------------------------------------------------------------------------------------- GAE
+
+
+def expert_weight(cfg: Config, update):
+    """The imitation term's weight at `update` (the number of updates done before this one):
+    expert_coef, falling linearly to expert_floor x expert_coef over expert_updates updates
+    (constant when expert_updates is 0)."""
+    w = jnp.float32(cfg.expert_coef)
+    if cfg.expert_updates > 0:
+        left = jnp.clip(1.0 - jnp.asarray(update, jnp.float32) / cfg.expert_updates, 0.0, 1.0)
+        w = w * (cfg.expert_floor + (1.0 - cfg.expert_floor) * left)
+    return w
 
 
 def compute_gae(reward, value, last_value, done, terminated, valid, gamma, lam):
@@ -672,9 +685,7 @@ class PPO:
         if self.use_expert:
             cols += (traj.expert,)
         batch = tuple(flat(x) for x in cols + (w,))
-        expert_w = jnp.float32(cfg.expert_coef)
-        if cfg.expert_updates > 0:
-            expert_w = expert_w * jnp.clip(1.0 - ts.update / cfg.expert_updates, 0.0, 1.0)
+        expert_w = expert_weight(cfg, ts.update)
         m, mb = cfg.num_minibatches, self.mb_size
         grad_fn = jax.value_and_grad(self._loss, has_aux=True)
 
@@ -708,6 +719,8 @@ class PPO:
             epoch, (ts.params, ts.opt_state),
             (jax.random.split(key, e_n), jnp.arange(e_n)))
         stats = {k: v.mean() for k, v in aux.items()}
+        if self.use_expert:
+            stats["expert_weight"] = expert_w
         # explained variance of the rollout's value predictions (valid rows, global)
         n = jnp.maximum(self._psum(w.sum()), 1.0)
         t_mean = self._psum((target * w).sum()) / n
