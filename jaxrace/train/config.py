@@ -383,8 +383,9 @@ class Config:
 # thousands of envs on one accelerator; "cpu_estimated" is "cpu" on the opponent states the car
 # will see (each car's opponent estimator in the env, on the full scan: ~4x fewer env steps/s,
 # so its 19 min budget covers fewer updates).
-# The pool presets imitate the scripted passer, its weight falling to 0 over the run: two
-# seeds lifted every held-out band, a third all but 1.2-2 m (docs/decisions.md, the passer).
+# The pool presets imitate the scripted passer, its weight falling to 0 over the run: over
+# five seeds every held-out band rose, > 2 m met its target on all, 1.2-2 m on 2 (the
+# passer, in docs/decisions.md).
 # rew_collision = -100: at the env's -5 a pass 2 s sooner pays for a ~20% crash risk, so the
 # policy learns risky passes (docs/decisions.md).
 # domain randomisation and opponent variety of the pool presets (their start gaps stay below the
