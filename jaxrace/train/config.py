@@ -383,9 +383,9 @@ class Config:
 # thousands of envs on one accelerator; "cpu_estimated" is "cpu" on the opponent states the car
 # will see (each car's opponent estimator in the env, on the full scan: ~4x fewer env steps/s,
 # so its 19 min budget covers fewer updates).
-# The pool presets imitate the scripted passer, its weight falling to 0 over the run: over
-# five seeds every held-out band rose, > 2 m met its target on all, 1.2-2 m on 2 (the
-# passer, in docs/decisions.md).
+# The pool presets imitate the scripted passer, its weight falling to a quarter over the run
+# (to 0, five seeds: 1.2-2 m met its target on 2; to 0.25, two seeds: on 1, and 0.93-0.96 /
+# 0.04-0.07 on both; docs/decisions.md, the passer).
 # rew_collision = -100: at the env's -5 a pass 2 s sooner pays for a ~20% crash risk, so the
 # policy learns risky passes (docs/decisions.md).
 # domain randomisation and opponent variety of the pool presets (their start gaps stay below the
@@ -415,7 +415,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "rew_collision": -100.0, "track": ("default",),
             "track_pool": 256, "tracks_per_batch": 32, "track_refresh_every": 20,
             "start_gap": (1.0, 8.0), **_RANDOMIZED, **_VARIED_OPPONENTS,
-            "expert_coef": 1.0, "expert_updates": 2000},
+            "expert_coef": 1.0, "expert_updates": 2000, "expert_floor": 0.25},
     # the issue-13 CPU run: many tracks, randomised car and sensors, varied opponents, <= 20 min
     "pool": {"num_envs": 256, "num_steps": 32, "num_updates": 1500, "num_minibatches": 5,
              "update_epochs": 4, "max_time": 40.0, "lr": 3e-4, "chunk_updates": 10,
@@ -423,7 +423,7 @@ PRESETS: dict[str, dict[str, Any]] = {
              "start_gap": (1.0, 8.0), "rew_collision": -100.0, "max_minutes": 19.0,
              "track": ("default",), "track_pool": 64, "tracks_per_batch": 16,
              "track_refresh_every": 30, **_RANDOMIZED, **_VARIED_OPPONENTS,
-             "expert_coef": 1.0, "expert_updates": 1500},
+             "expert_coef": 1.0, "expert_updates": 1500, "expert_floor": 0.25},
     # CI-sized pool run: three short generated tracks (lab family), two active at a time
     "test_pool": {"num_envs": 8, "num_steps": 16, "num_updates": 4, "num_minibatches": 2,
                   "update_epochs": 2, "hidden": (32, 32), "max_time": 4.0, "lr": 1e-3,
